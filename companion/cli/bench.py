@@ -1,0 +1,29 @@
+"""`flatfield bench TARGET [--json]`: measure this machine and print the figures.
+
+A target is a module with ``measure(quick: bool) -> dict`` (the figures, JSON-ready) and
+``format_table(figures: dict) -> str`` (the human-readable table).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+
+TARGETS = {
+    "fields": "fields.benchmark",
+    "plant": "sitl_plant.bench",
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("target", choices=sorted(TARGETS), help="what to measure")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--quick", action="store_true",
+                        help="fewer repetitions (a smoke run; figures are noisier)")
+
+
+def run(args: argparse.Namespace) -> int:
+    module = importlib.import_module(TARGETS[args.target])
+    figures = module.measure(quick=args.quick)
+    print(json.dumps(figures, indent=2) if args.json else module.format_table(figures))
+    return 0

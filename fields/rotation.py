@@ -1,0 +1,159 @@
+"""The one rotation helper of the project.
+
+Conventions (PAPER.md): world NED, body FRD, rotation matrices map body to world,
+quaternions are ``[w, x, y, z]`` (Hamilton, body-to-NED, as MAVLink sends them), Euler
+angles are Z-Y-X: ``R = Rz(psi) @ Ry(theta) @ Rx(phi)`` and are passed as
+``(phi, theta, psi)`` (roll, pitch, yaw) in radians.
+
+Every function accepts a single value or a stack (leading axes) and works on numpy
+arrays; scipy's ``Rotation`` (scalar-last) is used only through :func:`to_scipy` /
+:func:`from_scipy` so the element order is converted in exactly one place.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+__all__ = [
+    "quat_to_matrix", "matrix_to_quat", "quat_multiply", "quat_conjugate", "quat_rotate",
+    "euler_to_quat", "quat_to_euler", "euler_to_matrix", "matrix_to_euler", "quat_normalize",
+    "hat", "vee", "to_scipy", "from_scipy", "axis_angle_to_quat", "quat_to_rotvec",
+]
+
+
+def quat_normalize(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion(s) with w >= 0 (the same rotation, one canonical sign)."""
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return np.where(q[..., :1] < 0.0, -q, q)
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` (apply b first, then a)."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ], axis=-1)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix (body to world) of unit quaternion(s) ``[w, x, y, z]``."""
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    r = np.empty(q.shape[:-1] + (3, 3))
+    r[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    r[..., 0, 1] = 2 * (x * y - w * z)
+    r[..., 0, 2] = 2 * (x * z + w * y)
+    r[..., 1, 0] = 2 * (x * y + w * z)
+    r[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    r[..., 1, 2] = 2 * (y * z - w * x)
+    r[..., 2, 0] = 2 * (x * z - w * y)
+    r[..., 2, 1] = 2 * (y * z + w * x)
+    r[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return r
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vector(s) v (body) into the world frame by quaternion(s) q."""
+    return np.einsum("...ij,...j->...i", quat_to_matrix(q), np.asarray(v, dtype=float))
+
+
+def to_scipy(q: np.ndarray) -> Rotation:
+    """scipy Rotation from ``[w, x, y, z]`` quaternion(s)."""
+    q = np.asarray(q, dtype=float)
+    return Rotation.from_quat(np.concatenate([q[..., 1:], q[..., :1]], axis=-1))
+
+
+def from_scipy(rot: Rotation) -> np.ndarray:
+    """``[w, x, y, z]`` quaternion(s), w >= 0, from a scipy Rotation."""
+    xyzw = rot.as_quat()
+    return quat_normalize(np.concatenate([xyzw[..., 3:], xyzw[..., :3]], axis=-1))
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """``[w, x, y, z]`` (w >= 0) of rotation matrix/matrices (robust, via scipy)."""
+    return from_scipy(Rotation.from_matrix(np.asarray(r, dtype=float)))
+
+
+def euler_to_quat(phi, theta, psi) -> np.ndarray:
+    """Z-Y-X Euler angles (rad) to ``[w, x, y, z]``: q = qz(psi) qy(theta) qx(phi)."""
+    cr, sr = np.cos(np.multiply(phi, 0.5)), np.sin(np.multiply(phi, 0.5))
+    cp, sp = np.cos(np.multiply(theta, 0.5)), np.sin(np.multiply(theta, 0.5))
+    cy, sy = np.cos(np.multiply(psi, 0.5)), np.sin(np.multiply(psi, 0.5))
+    return np.stack([
+        cy * cp * cr + sy * sp * sr,
+        cy * cp * sr - sy * sp * cr,
+        cy * sp * cr + sy * cp * sr,
+        sy * cp * cr - cy * sp * sr,
+    ], axis=-1)
+
+
+def euler_to_matrix(phi, theta, psi) -> np.ndarray:
+    return quat_to_matrix(euler_to_quat(phi, theta, psi))
+
+
+def matrix_to_euler(r: np.ndarray) -> np.ndarray:
+    """(phi, theta, psi) of body-to-world matrices, Z-Y-X; stacked on the last axis."""
+    r = np.asarray(r, dtype=float)
+    phi = np.arctan2(r[..., 2, 1], r[..., 2, 2])
+    theta = np.arctan2(-r[..., 2, 0], np.hypot(r[..., 2, 1], r[..., 2, 2]))
+    psi = np.arctan2(r[..., 1, 0], r[..., 0, 0])
+    return np.stack([phi, theta, psi], axis=-1)
+
+
+def quat_to_euler(q: np.ndarray) -> np.ndarray:
+    """(phi, theta, psi) in rad of ``[w, x, y, z]`` quaternion(s), Z-Y-X."""
+    q = np.asarray(q, dtype=float)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    phi = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    theta = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    psi = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.stack([phi, theta, psi], axis=-1)
+
+
+def axis_angle_to_quat(rotvec: np.ndarray) -> np.ndarray:
+    """Quaternion of rotation vector(s) (axis * angle, rad); exact for small angles too."""
+    v = np.asarray(rotvec, dtype=float)
+    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(half)/angle -> 0.5 as angle -> 0; the series avoids 0/0.
+    k = np.where(angle > 1e-8, np.sin(half) / np.where(angle > 1e-8, angle, 1.0),
+                 0.5 - angle * angle / 48.0)
+    return np.concatenate([np.cos(half), v * k], axis=-1)
+
+
+def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (axis * angle, |angle| <= pi) of ``[w, x, y, z]`` quaternion(s)."""
+    q = quat_normalize(q)
+    w = np.clip(q[..., :1], -1.0, 1.0)
+    s = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, w)
+    k = np.where(s > 1e-12, angle / np.where(s > 1e-12, s, 1.0), 2.0)
+    return q[..., 1:] * k
+
+
+def hat(v: np.ndarray) -> np.ndarray:
+    """Skew matrix ``[v]x`` with ``hat(a) @ b == cross(a, b)``."""
+    v = np.asarray(v, dtype=float)
+    x, y, z = np.moveaxis(v, -1, 0)
+    o = np.zeros_like(x)
+    return np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1),
+                     np.stack([-y, x, o], -1)], -2)
+
+
+def vee(m: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`hat` (antisymmetric part taken, so slightly non-skew input is fine)."""
+    m = np.asarray(m, dtype=float)
+    return 0.5 * np.stack([m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0],
+                           m[..., 1, 0] - m[..., 0, 1]], axis=-1)

@@ -1,0 +1,1 @@
+"""The bundled emulated vehicle: physics, autopilot emulation, MAVLink endpoint, NatNet mocap."""
