@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 
 __all__ = [
     "quat_to_matrix", "matrix_to_quat", "quat_multiply", "quat_conjugate", "quat_rotate",
-    "euler_to_quat", "quat_to_euler", "euler_to_matrix", "matrix_to_euler", "quat_normalize",
+    "euler_to_quat", "euler_to_quat_parts", "quat_to_euler", "euler_to_matrix", "matrix_to_euler", "quat_normalize",
     "hat", "vee", "to_scipy", "from_scipy", "axis_angle_to_quat", "quat_to_rotvec",
 ]
 
@@ -86,17 +86,22 @@ def matrix_to_quat(r: np.ndarray) -> np.ndarray:
     return from_scipy(Rotation.from_matrix(np.asarray(r, dtype=float)))
 
 
+def euler_to_quat_parts(phi, theta, psi, xp=np):
+    """``(w, x, y, z)`` of Z-Y-X Euler angles (rad), q = qz(psi) qy(theta) qx(phi), as
+    separate components; ``xp`` is ``math`` for plain floats (the per-tick path, where
+    numpy's per-call overhead dominates) or ``numpy`` for arrays."""
+    cr, sr = xp.cos(0.5 * phi), xp.sin(0.5 * phi)
+    cp, sp = xp.cos(0.5 * theta), xp.sin(0.5 * theta)
+    cy, sy = xp.cos(0.5 * psi), xp.sin(0.5 * psi)
+    return (cy * cp * cr + sy * sp * sr, cy * cp * sr - sy * sp * cr,
+            cy * sp * cr + sy * cp * sr, sy * cp * cr - cy * sp * sr)
+
+
 def euler_to_quat(phi, theta, psi) -> np.ndarray:
     """Z-Y-X Euler angles (rad) to ``[w, x, y, z]``: q = qz(psi) qy(theta) qx(phi)."""
-    cr, sr = np.cos(np.multiply(phi, 0.5)), np.sin(np.multiply(phi, 0.5))
-    cp, sp = np.cos(np.multiply(theta, 0.5)), np.sin(np.multiply(theta, 0.5))
-    cy, sy = np.cos(np.multiply(psi, 0.5)), np.sin(np.multiply(psi, 0.5))
-    return np.stack([
-        cy * cp * cr + sy * sp * sr,
-        cy * cp * sr - sy * sp * cr,
-        cy * sp * cr + sy * cp * sr,
-        sy * cp * cr - cy * sp * sr,
-    ], axis=-1)
+    parts = euler_to_quat_parts(np.asarray(phi, dtype=float), np.asarray(theta, dtype=float),
+                                np.asarray(psi, dtype=float))
+    return np.stack(np.broadcast_arrays(*parts), axis=-1)
 
 
 def euler_to_matrix(phi, theta, psi) -> np.ndarray:

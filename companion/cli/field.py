@@ -1,0 +1,108 @@
+"""`flatfield field check|plot|example`: inspect a field spec before flying it.
+
+SPEC is a JSON file, or the name of a bundled example (``flatfield field example``
+lists them), so a new user can try the paper's fields with no files at hand.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from fields import SpecError, from_spec
+from fields.paper import EXAMPLES
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    check = sub.add_parser("check", help="validate and certify a spec against vehicle limits")
+    check.add_argument("spec", help="JSON file or bundled example name")
+    check.add_argument("--box", nargs=6, type=float, metavar=("XLO", "YLO", "ZLO", "XHI", "YHI", "ZHI"),
+                       help="region to certify, NED m (default: 1.2 m around the field centre, 0.2 m vertically)")
+    check.add_argument("--step", type=float, default=0.1, help="grid step, m (default 0.1)")
+    check.add_argument("--yaw", choices=("fixed", "velocity"), default="fixed")
+    check.add_argument("--mass", type=float, help="vehicle mass, kg")
+    check.add_argument("--json", action="store_true", help="print the certificate as JSON")
+    plot = sub.add_parser("plot", help="quiver plots of velocity, acceleration, jerk, snap (PNG)")
+    plot.add_argument("spec", help="JSON file or bundled example name")
+    plot.add_argument("-o", "--out", required=True, help="PNG file to write")
+    plot.add_argument("--lo", nargs=2, type=float, metavar=("X", "Y"))
+    plot.add_argument("--hi", nargs=2, type=float, metavar=("X", "Y"))
+    plot.add_argument("--z", type=float, help="slice height, NED m")
+    plot.add_argument("-n", type=int, default=21, help="arrows per axis")
+    ex = sub.add_parser("example", help="list bundled examples, or print one as JSON")
+    ex.add_argument("name", nargs="?", choices=sorted(EXAMPLES))
+
+
+def load_spec(arg: str) -> dict:
+    """A spec from a JSON file, or a bundled example by name."""
+    path = Path(arg)
+    if path.exists():
+        try:
+            return json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise SpecError("", f"{arg}: not readable as JSON: {exc}") from None
+    if arg in EXAMPLES:
+        return EXAMPLES[arg]()
+    raise SpecError("", f"{arg}: no such file, and not an example ({', '.join(EXAMPLES)})")
+
+
+def _centre(spec: dict) -> tuple[float, float, float]:
+    """Where a field is about: the first centre/at/offset found, else the origin."""
+    stack = [spec]
+    while stack:
+        node = stack.pop(0)
+        if isinstance(node, dict):
+            for key in ("center", "at", "offset"):
+                v = node.get(key)
+                if isinstance(v, list) and len(v) >= 2:
+                    return (float(v[0]), float(v[1]), float(v[2]) if len(v) > 2 else 0.0)
+            stack.extend(v for v in node.values() if isinstance(v, (dict, list)))
+        elif isinstance(node, list):
+            stack.extend(node)
+    return (0.0, 0.0, 0.0)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.action == "example":
+        if args.name is None:
+            print("\n".join(sorted(EXAMPLES)))
+        else:
+            print(json.dumps(EXAMPLES[args.name](), indent=2))
+        return 0
+    try:
+        spec = load_spec(args.spec)
+        field = from_spec(spec)
+    except SpecError as exc:
+        print(f"field rejected: {exc}", file=sys.stderr)
+        return 1
+    c = _centre(spec)
+    if args.action == "plot":
+        from fields.plot import flow_figure
+
+        lo = args.lo or (c[0] - 1.6, c[1] - 1.6)
+        hi = args.hi or (c[0] + 1.6, c[1] + 1.6)
+        fig = flow_figure(field, lo, hi, c[2] if args.z is None else args.z, n=args.n,
+                          title=f"{args.spec}: flow derivatives at z = "
+                                f"{c[2] if args.z is None else args.z:g} m (NED)")
+        fig.savefig(args.out, dpi=110)
+        print(f"wrote {args.out}")
+        return 0
+    from fields.certify import Box, Limits, certify
+    from fields.flatness import YawMode
+
+    box = Box(tuple(args.box[:3]), tuple(args.box[3:]), args.step) if args.box else Box(
+        (c[0] - 1.2, c[1] - 1.2, c[2] - 0.2), (c[0] + 1.2, c[1] + 1.2, c[2] + 0.2), args.step)
+    limits = Limits(mass=args.mass) if args.mass else Limits()
+    cert = certify(field, box, limits, YawMode(args.yaw))
+    if args.json:
+        out = cert.to_dict()
+        out["max_speed_scale"] = out["max_speed_scale"] if math.isfinite(
+            out["max_speed_scale"]) else None
+        print(json.dumps(out, indent=2))
+    else:
+        print(f"box {box.lo} .. {box.hi} (NED m), yaw {args.yaw}")
+        print(cert.summary())
+    return 0 if cert.feasible else 3
