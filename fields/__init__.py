@@ -8,14 +8,10 @@ Public API::
     fields.flatness.endogenous(derivs, yaw, mass, inertia, g)
     fields.certify(field, region, limits)    # worst demands and max speed scale
 """
+from fields import flatness
+from fields.certification import Box, Certificate, Limits, certify
 from fields.field import Field, from_spec
 from fields.spec import SpecError
 
-__all__ = ["Field", "from_spec", "SpecError", "certify", "Limits", "Box"]
-
-
-def __getattr__(name):  # certification pulls in the transform: load it on first use
-    if name in ("certify", "Limits", "Box", "Certificate"):
-        from fields import certify as _c
-        return getattr(_c, name)
-    raise AttributeError(name)
+__all__ = ["Field", "from_spec", "SpecError", "certify", "Limits", "Box", "Certificate",
+           "flatness"]

@@ -64,7 +64,10 @@ class Field:
         pts = np.asarray(points, dtype=float)
         if pts.shape == (3,):
             f = self.evaluator(order)
-            return np.array(f(pts[0], pts[1], pts[2])).reshape(order, 3)
+            # Python floats, not numpy scalars: faster, and a pole raises (-> all NaN)
+            # instead of giving a silent inf.
+            x, y, z = pts.tolist()
+            return np.array(f(x, y, z)).reshape(order, 3)
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise ValueError(f"points must have shape (3,) or (N, 3), got {pts.shape}")
         f = self.evaluator(order, vectorised=True)

@@ -30,7 +30,7 @@ from fields.graph import Graph
 from fields.rotation import euler_to_quat_parts
 from fields.taylor import compile_jets
 
-__all__ = ["endogenous", "FlatState", "YawMode", "velocity_yaw", "G0"]
+__all__ = ["endogenous", "endogenous_point", "FlatState", "YawMode", "velocity_yaw", "G0"]
 
 G0 = 9.80665  # standard gravity, m/s^2
 
@@ -167,10 +167,25 @@ def _inertia_matrix(key: tuple) -> tuple:
 
 def _inertia(inertia) -> tuple:
     """Inertia as a 3x3 tuple (cached: the per-tick caller passes the same value)."""
+    try:
+        return _inertia_matrix(inertia)  # the per-tick caller passes the same tuple
+    except TypeError:  # unhashable: a list or an array
+        pass
     if isinstance(inertia, np.ndarray):
         inertia = inertia.tolist()
-    key = tuple(tuple(r) if isinstance(r, (list, tuple)) else r for r in inertia)
-    return _inertia_matrix(key)
+    return _inertia_matrix(tuple(tuple(r) if isinstance(r, (list, tuple)) else r
+                                 for r in inertia))
+
+
+def endogenous_point(flow: tuple, yaw: tuple, mass: float, inertia, g: float = G0) -> tuple:
+    """Per-tick form of :func:`endogenous` for one point, on plain floats.
+
+    flow: the flat tuple of :meth:`fields.Field.evaluator` (v, a, jerk, snap; 12
+    values); yaw: (psi, psi', psi''). Returns tuples ``(euler, quaternion, rotation rows,
+    body_rates, body_accel, thrust, torque)`` -- no arrays, which at this size would cost
+    more than the arithmetic."""
+    d = (flow[0:3], flow[3:6], flow[6:9], flow[9:12])
+    return _transform(d, yaw, mass, _inertia(inertia), g, math)
 
 
 def endogenous(derivs, yaw=(0.0, 0.0, 0.0), mass=None, inertia=None, g: float = G0):

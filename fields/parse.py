@@ -110,9 +110,11 @@ class _Walker:
                 return a / b
             return a ** b
         if isinstance(node, ast.Call):
-            if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
-                what = node.func.id if isinstance(node.func, ast.Name) else type(node.func).__name__
-                raise ExpressionError(f"function {what!r} not allowed{_where(node)} "
+            if not isinstance(node.func, ast.Name):
+                raise ExpressionError(f"calling {type(node.func).__name__} is not allowed"
+                                      f"{_where(node)} (only {', '.join(FUNCTIONS)})")
+            if node.func.id not in FUNCTIONS:
+                raise ExpressionError(f"function {node.func.id!r} not allowed{_where(node)} "
                                       f"(allowed: {', '.join(FUNCTIONS)})")
             arity, build = FUNCTIONS[node.func.id]
             if node.keywords or len(node.args) != arity or any(

@@ -271,10 +271,31 @@ def _live(lines: list[str], rets: list[Rep]) -> list[str]:
     return keep[::-1]
 
 
+def _inline(lines: list[str], rets: list[Rep]) -> list[str]:
+    """Substitute locals read exactly once into their reader: fewer stores and loads
+    in the interpreter, the same arithmetic."""
+    uses: dict[str, int] = {}
+    for ln in lines:
+        for nm in _NAME.findall(ln.split(" = ", 1)[1]):
+            uses[nm] = uses.get(nm, 0) + 1
+    keep_names = {r for r in rets if isinstance(r, str)}
+    exprs: dict[str, str] = {}
+    out = []
+    for ln in lines:
+        target, expr = ln.split(" = ", 1)
+        expr = _NAME.sub(lambda m: f"({exprs[m.group(0)]})" if m.group(0) in exprs
+                         else m.group(0), expr)
+        if uses.get(target, 0) == 1 and target not in keep_names:
+            exprs[target] = expr
+        else:
+            out.append(f"{target} = {expr}")
+    return out
+
+
 def _build(src_lines: list[str], args: list[str], rets: list[Rep], backend: str,
            name: str) -> Callable:
     ns = dict(SCALAR if backend == "scalar" else VECTOR)
-    src_lines = _live(src_lines, rets)
+    src_lines = _inline(_live(src_lines, rets), rets)
     ret = ", ".join(_atom(r) if r is not None else "0.0" for r in rets)
     body = "\n".join("        " + ln for ln in src_lines)
     if backend == "scalar":

@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
         fig.savefig(args.out, dpi=110)
         print(f"wrote {args.out}")
         return 0
-    from fields.certify import Box, Limits, certify
+    from fields.certification import Box, Limits, certify
     from fields.flatness import YawMode
 
     box = Box(tuple(args.box[:3]), tuple(args.box[3:]), args.step) if args.box else Box(
@@ -103,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
             out["max_speed_scale"]) else None
         print(json.dumps(out, indent=2))
     else:
-        print(f"box {box.lo} .. {box.hi} (NED m), yaw {args.yaw}")
+        fmt = lambda v: "[" + ", ".join(f"{c:.2f}" for c in v) + "]"  # noqa: E731
+        print(f"box {fmt(box.lo)} .. {fmt(box.hi)} (NED m), yaw {args.yaw}")
         print(cert.summary())
     return 0 if cert.feasible else 3
