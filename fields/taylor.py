@@ -57,6 +57,10 @@ class _Writer:
     def __init__(self) -> None:
         self.lines: list[str] = []
         self.n = 0
+        # name -> (k, atom) for locals that are a constant times another local: later
+        # products fold k in (the chains k1*(k2*(k3*a)) of the recurrences collapse).
+        self.scaled: dict[str, tuple[float, str]] = {}
+        self._scaled_exprs: dict[str, tuple[float, str]] = {}
 
     def bind(self, expr: Rep, hint: str) -> Rep:
         """A local holding ``expr`` (or the constant itself: no line for those)."""
@@ -67,10 +71,11 @@ class _Writer:
         self.n += 1
         name = f"{hint}_{self.n}"
         self.lines.append(f"{name} = {expr}")
+        if expr in self._scaled_exprs:
+            self.scaled[name] = self._scaled_exprs[expr]
         return name
 
-    @staticmethod
-    def prod(w: float, *factors: Rep) -> Rep:
+    def prod(self, w: float, *factors: Rep) -> Rep:
         """``w * prod(factors)`` as an expression string, folding zeros and constants."""
         atoms = []
         for f in factors:
@@ -79,6 +84,8 @@ class _Writer:
             if isinstance(f, float):
                 w *= f
             else:
+                k, f = self.scaled.get(f, (1.0, f))
+                w *= k
                 atoms.append(f)
         if w == 0.0:
             return None
@@ -87,8 +94,12 @@ class _Writer:
         if w == 1.0:
             return "*".join(atoms)
         if w == -1.0:
-            return "-" + "*".join(atoms)
-        return "*".join([_atom(w)] + atoms)
+            expr = "-" + "*".join(atoms)
+        else:
+            expr = "*".join([_atom(w)] + atoms)
+        if len(atoms) == 1:
+            self._scaled_exprs[expr] = (w, atoms[0])
+        return expr
 
     @staticmethod
     def total(terms: Sequence[Rep]) -> Rep:
