@@ -14,6 +14,9 @@ R(t) is propagated as a Taylor series of degree 2 through these formulas by gene
 code (:mod:`fields.taylor`) from the series of the acceleration (a, jerk, snap) and of
 psi; so body rates need the 3rd flow derivative and torque the 4th, as in the paper.
 Singular only where b3 is parallel to y_c (90 deg of roll) and in free fall (a = g e3).
+``euler`` is the canonical Z-Y-X triple with theta in [-pi/2, pi/2]: in inverted flight
+(downward acceleration beyond g) the paper's theta = atan2(beta_a, beta_b) exceeds
+pi/2 and names the same rotation as (phi - pi, pi - theta, psi - pi).
 
 Yaw: :class:`YawMode` ``fixed`` (the paper: psi constant) or ``velocity`` (psi follows
 the horizontal velocity, psi' and psi'' from the same flow derivatives).
