@@ -11,6 +11,8 @@ arrays; scipy's ``Rotation`` (scalar-last) is used only through :func:`to_scipy`
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -37,6 +39,13 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` (apply b first, then a)."""
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
+    if a.ndim == 1 and b.ndim == 1:  # one pair: plain floats beat numpy's per-call cost
+        aw, ax, ay, az = a.tolist()
+        bw, bx, by, bz = b.tolist()
+        return np.array([aw * bw - ax * bx - ay * by - az * bz,
+                         aw * bx + ax * bw + ay * bz - az * by,
+                         aw * by - ax * bz + ay * bw + az * bx,
+                         aw * bz + ax * by - ay * bx + az * bw])
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
     bw, bx, by, bz = np.moveaxis(b, -1, 0)
     return np.stack([
@@ -50,6 +59,12 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """Rotation matrix (body to world) of unit quaternion(s) ``[w, x, y, z]``."""
     q = np.asarray(q, dtype=float)
+    if q.ndim == 1:
+        w, x, y, z = q.tolist()
+        return np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
     w, x, y, z = np.moveaxis(q, -1, 0)
     r = np.empty(q.shape[:-1] + (3, 3))
     r[..., 0, 0] = 1 - 2 * (y * y + z * z)
@@ -130,6 +145,11 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
 def axis_angle_to_quat(rotvec: np.ndarray) -> np.ndarray:
     """Quaternion of rotation vector(s) (axis * angle, rad); exact for small angles too."""
     v = np.asarray(rotvec, dtype=float)
+    if v.ndim == 1:
+        x, y, z = v.tolist()
+        angle = math.sqrt(x * x + y * y + z * z)
+        k = math.sin(0.5 * angle) / angle if angle > 1e-8 else 0.5 - angle * angle / 48.0
+        return np.array([math.cos(0.5 * angle), x * k, y * k, z * k])
     angle = np.linalg.norm(v, axis=-1, keepdims=True)
     half = 0.5 * angle
     # sin(half)/angle -> 0.5 as angle -> 0; the series avoids 0/0.
@@ -140,6 +160,16 @@ def axis_angle_to_quat(rotvec: np.ndarray) -> np.ndarray:
 
 def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
     """Rotation vector (axis * angle, |angle| <= pi) of ``[w, x, y, z]`` quaternion(s)."""
+    q = np.asarray(q, dtype=float)
+    if q.ndim == 1:
+        w, x, y, z = q.tolist()
+        n = math.sqrt(w * w + x * x + y * y + z * z)
+        if w < 0:
+            n = -n
+        w, x, y, z = w / n, x / n, y / n, z / n
+        s = math.sqrt(x * x + y * y + z * z)
+        k = 2.0 * math.atan2(s, w) / s if s > 1e-12 else 2.0
+        return np.array([x * k, y * k, z * k])
     q = quat_normalize(q)
     w = np.clip(q[..., :1], -1.0, 1.0)
     s = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
@@ -151,6 +181,9 @@ def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
 def hat(v: np.ndarray) -> np.ndarray:
     """Skew matrix ``[v]x`` with ``hat(a) @ b == cross(a, b)``."""
     v = np.asarray(v, dtype=float)
+    if v.ndim == 1:
+        x, y, z = v.tolist()
+        return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
     x, y, z = np.moveaxis(v, -1, 0)
     o = np.zeros_like(x)
     return np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1),
