@@ -1,0 +1,424 @@
+"""What both emulated flight stacks share: clocks, inner loops, arming, telemetry values.
+
+An :class:`AutopilotCore` is pure: it owns no socket and no clock. It senses the physics
+it is attached to (as an IMU + AHRS would), is handed decoded MAVLink inputs as typed
+values, and writes motor commands back. A profile (px4.py, ardupilot.py) decides what
+the inputs mean: modes, setpoint semantics, which poses are fused, failsafes.
+
+Per call of :meth:`update` (once per physics step) the core runs its outer loop (mode
+logic, position control) at ``outer_rate_hz`` and its inner loops (attitude, rate,
+mixer) at ``control_rate_hz``, both on the physics clock.
+"""
+from __future__ import annotations
+
+import abc
+import logging
+import math
+import random
+from dataclasses import dataclass
+
+from fields.rotation import euler_to_quat
+
+from .control import AttitudeController, Mixer, RateController, RateGains
+from .estimator import VisionFusion
+from .params import ParamStore
+from .physics import QuadrotorPhysics
+from .position_control import PositionController
+from .values import (AttitudeSetpointEcho, AttitudeTarget, Command, CommandAck, Estimate,
+                     ExternalPose, ImuSample, LandedState, MavResult, Severity, StatusText,
+                     VehicleStatus, finite)
+
+log = logging.getLogger("sitl_plant.autopilot")
+
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_NAV_LAND = 21
+ARM_FORCE_MAGIC = 21196  # param2 of ARM_DISARM that overrides checks (PX4 and ArduPilot)
+
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_MODE_FLAG_GUIDED_ENABLED = 8
+MAV_MODE_FLAG_STABILIZE_ENABLED = 16
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """White noise of the HIGHRES_IMU samples: accel m/s^2, gyro rad/s (1 sigma)."""
+
+    accel_std: float = 0.05
+    gyro_std: float = 0.005
+
+
+@dataclass(frozen=True)
+class CoreConfig:
+    """Loop rates (Hz) and sensor noise of the emulated flight controller.
+
+    The inner loops (attitude, rate, mixer) run at 250 Hz: slower than PX4's usual rate
+    loop (IMU_GYRO_RATEMAX 400 Hz) but, at a 22 rad/s rate-loop bandwidth, the sample
+    delay costs under 3 deg of phase, and it keeps a lockstep flight cheap.
+    """
+
+    control_rate_hz: float = 250.0
+    outer_rate_hz: float = 50.0
+    rate_gains: RateGains = RateGains()
+    imu_noise: ImuNoise = ImuNoise()
+    seed: int = 0
+
+
+class AutopilotCore(abc.ABC):
+    """Shared machinery; see the module docstring. Subclasses implement the hooks."""
+
+    autopilot_type: int = 0  # MAV_AUTOPILOT
+
+    def __init__(self, physics: QuadrotorPhysics, params: ParamStore,
+                 config: CoreConfig | None = None, sysid: int = 1, compid: int = 1) -> None:
+        self.phys = physics
+        self.params = params
+        self.cfg = config or CoreConfig()
+        self.sysid, self.compid = sysid, compid
+        af = physics.cfg
+        self.att_ctrl = AttitudeController()
+        self.rate_ctrl = RateController(self.cfg.rate_gains)
+        self.mixer = Mixer(af, self._thrust_curve_param())
+        self.pos_ctrl = PositionController(af.gravity)
+        self.vision = VisionFusion()
+        # One noise stream per vehicle, reproducible from the seed.
+        self._rng = random.Random(self.cfg.seed * 1009 + sysid)
+        self._ctrl_dt = 1.0 / self.cfg.control_rate_hz
+        self._outer_dt = 1.0 / self.cfg.outer_rate_hz
+        self._next_ctrl = self._next_outer = physics.t
+        self.next_due = physics.t
+        self._j = af.inertia
+        self.armed = False
+        self._armed_at = 0.0
+        self._has_flown = False
+        self._landed_since: float | None = physics.t if physics.landed else None
+        # Inner-loop demand, written by the profile's guidance: an attitude (with body-rate
+        # feed-forward) or, when _q_sp is None, a body-rate setpoint; collective thrust.
+        self._q_sp: tuple | None = (physics.qw, physics.qx, physics.qy, physics.qz)
+        self._ff = (0.0, 0.0, 0.0)
+        self._rate_sp = (0.0, 0.0, 0.0)
+        self._rate_override: tuple | None = None
+        self._rate_sp_used = (0.0, 0.0, 0.0)
+        self._thrust_sp = 0.0
+        self._texts: list[StatusText] = []
+        self.rejected_inputs = 0
+        self._pose_kinds_refused: set[tuple] = set()
+        self.apply_params()
+
+    # ---- hooks for the profiles ----------------------------------------------------------
+    @abc.abstractmethod
+    def _thrust_curve_param(self) -> float: ...
+
+    @abc.abstractmethod
+    def apply_params(self) -> None:
+        """Push parameter values into the controllers (after start-up or a PARAM_SET)."""
+
+    @abc.abstractmethod
+    def _guidance(self, t: float, dt: float) -> None:
+        """Outer loop: mode logic and failsafes; sets the inner-loop demand."""
+
+    @abc.abstractmethod
+    def _accepts_pose(self, pose: ExternalPose) -> bool:
+        """Whether the profile's estimator fuses this kind of pose message."""
+
+    @abc.abstractmethod
+    def _on_attitude_target(self, t: float, sp: AttitudeTarget) -> None: ...
+
+    @abc.abstractmethod
+    def _set_mode(self, t: float, cmd: Command) -> CommandAck: ...
+
+    @abc.abstractmethod
+    def _prearm_failure(self, t: float) -> str | None:
+        """Why arming is refused now, or None."""
+
+    @abc.abstractmethod
+    def _arm_refused_result(self) -> MavResult: ...
+
+    @abc.abstractmethod
+    def _mode_status(self) -> tuple[int, int, str]:
+        """(base mode flags without ARMED, custom_mode, human-readable mode name)."""
+
+    @abc.abstractmethod
+    def _disarm_delays(self) -> tuple[float, float]:
+        """(seconds landed after a flight, seconds armed without take-off); < 0 = never."""
+
+    def _other_command(self, t: float, cmd: Command) -> CommandAck:
+        return CommandAck(cmd.command, MavResult.UNSUPPORTED)
+
+    def _on_disarm(self) -> None:
+        """Profile hook: reset mode state on disarm."""
+
+    # ---- inputs ------------------------------------------------------------------------
+    @property
+    def t(self) -> float:
+        return self.phys.t
+
+    def set_attitude_target(self, sp: AttitudeTarget) -> None:
+        """SET_ATTITUDE_TARGET as decoded by a shell. Non-finite fields are refused."""
+        if sp.target_system not in (0, self.sysid) or sp.target_component not in (0, self.compid):
+            return
+        mask = sp.type_mask
+        # Ignored fields may carry NaN (a sender's "not provided"); used ones must be finite.
+        ok = ((not sp.attitude_used or finite(*sp.q))
+              and all(math.isfinite(r) for r, bit in zip(sp.body_rates, (1, 2, 4))
+                      if not mask & bit)
+              and (mask & 64 or math.isfinite(sp.thrust)))
+        if not ok:
+            self.rejected_inputs += 1
+            if self.rejected_inputs == 1 or self.rejected_inputs % 100 == 0:
+                log.warning("vehicle %d: ignored SET_ATTITUDE_TARGET with non-finite used "
+                            "fields (mask %d, q %s, rates %s, thrust %s); %d so far", self.sysid,
+                            mask, sp.q, sp.body_rates, sp.thrust, self.rejected_inputs)
+            return
+        self._on_attitude_target(self.t, sp)
+
+    def external_pose(self, pose: ExternalPose) -> None:
+        """An external pose; fused if this profile's estimator takes that message."""
+        if not self._accepts_pose(pose) or not finite(*pose.position):
+            self.vision.rejected += 1
+            kind = (pose.source.name, pose.estimator_type, finite(*pose.position))
+            if kind not in self._pose_kinds_refused:  # once per kind: it usually repeats
+                self._pose_kinds_refused.add(kind)
+                log.warning("vehicle %d: external pose not fused: %s%s", self.sysid,
+                            pose.source.name, " with non-finite position" if not kind[2] else
+                            f" (estimator type {pose.estimator_type}, frame {pose.frame_id}) is "
+                            f"not used by this autopilot's estimator")
+            return
+        yaw = None
+        if finite(*pose.q) and any(pose.q):
+            w, x, y, z = pose.q  # Z-Y-X yaw, as fields.rotation.quat_to_euler (scalar here)
+            yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+        # Stamped at arrival minus the configured sensor delay (PX4 without a converged
+        # TIMESYNC uses the arrival time; EKF2_EV_DELAY / VISO_DELAY_MS then compensate).
+        self.vision.fuse(self.t - self._vision_delay(), pose.position, yaw)
+
+    def command(self, cmd: Command) -> CommandAck:
+        """COMMAND_LONG/INT (or SET_MODE mapped to DO_SET_MODE); returns the ACK to send."""
+        if cmd.target_system not in (0, self.sysid):
+            return CommandAck(cmd.command, MavResult.DENIED)
+        if not finite(*(p for p in cmd.params if p == p)):
+            return CommandAck(cmd.command, MavResult.DENIED, "command with infinite parameter")
+        needed = {MAV_CMD_COMPONENT_ARM_DISARM: 1, MAV_CMD_DO_SET_MODE: 2}.get(cmd.command, 0)
+        if not finite(*cmd.params[:needed]):
+            # NaN means "unset" in MAVLink (MAVSDK fills unused params with it), but arm/disarm
+            # and the mode need their values.
+            return CommandAck(cmd.command, MavResult.DENIED,
+                              f"command {cmd.command}: NaN in params 1-{needed}")
+        t = self.t
+        if cmd.command == MAV_CMD_COMPONENT_ARM_DISARM:
+            return self._arm_disarm(t, cmd)
+        if cmd.command == MAV_CMD_DO_SET_MODE:
+            return self._set_mode(t, cmd)
+        return self._other_command(t, cmd)
+
+    def set_param(self, name: str, value: float) -> str | None:
+        err = self.params.set(name, value)
+        if err is None:
+            self.apply_params()
+        return err
+
+    # ---- arming ------------------------------------------------------------------------
+    def _arm_disarm(self, t: float, cmd: Command) -> CommandAck:
+        arm = cmd.params[0] > 0.5
+        force = abs(cmd.params[1] - ARM_FORCE_MAGIC) < 0.5
+        if arm:
+            if self.armed:
+                return CommandAck(cmd.command, MavResult.ACCEPTED)
+            why = None if force else self._prearm_failure(t)
+            if why is not None:
+                return CommandAck(cmd.command, self._arm_refused_result(), why)
+            self.armed, self._armed_at, self._has_flown = True, t, False
+            self.rate_ctrl.reset()
+            self.pos_ctrl.reset()
+            self.say(Severity.INFO, "Armed")
+            return CommandAck(cmd.command, MavResult.ACCEPTED)
+        if not self.armed:
+            return CommandAck(cmd.command, MavResult.ACCEPTED)
+        if not self.phys.landed and not force:
+            why = "Disarming denied: not landed"
+            return CommandAck(cmd.command, MavResult.DENIED, why)
+        self.disarm("commanded")
+        return CommandAck(cmd.command, MavResult.ACCEPTED)
+
+    def disarm(self, reason: str) -> None:
+        self.armed = False
+        self.phys.commands = (0.0, 0.0, 0.0, 0.0)
+        self._on_disarm()
+        self.say(Severity.INFO, f"Disarmed ({reason})")
+
+    def say(self, severity: Severity, text: str) -> None:
+        self._texts.append(StatusText(severity, text[:50]))
+
+    # ---- time --------------------------------------------------------------------------
+    def update(self) -> None:
+        """Run the loops that are due at the physics' current time; call before each step.
+
+        ``next_due`` (plant time, s) lets a stepping loop skip the call when nothing is due.
+        """
+        t = self.phys.t
+        if t + 1e-9 >= self._next_outer:
+            self._next_outer = max(self._next_outer + self._outer_dt, t)
+            self._landed_bookkeeping(t)
+            self._guidance(t, self._outer_dt)
+        if t + 1e-9 >= self._next_ctrl:
+            self._next_ctrl = max(self._next_ctrl + self._ctrl_dt, t)
+            self._inner(self._ctrl_dt)
+        self.next_due = min(self._next_outer, self._next_ctrl) - 1e-9
+
+    def _landed_bookkeeping(self, t: float) -> None:
+        landed = self.phys.landed
+        if not landed:
+            self._landed_since = None
+            if self.armed:
+                self._has_flown = True
+        elif self._landed_since is None:
+            self._landed_since = t
+        if self.armed and landed:
+            after_flight, preflight = self._disarm_delays()
+            if self._has_flown and after_flight >= 0 and t - self._landed_since >= after_flight:
+                self.disarm("landed")
+            elif (not self._has_flown and preflight >= 0
+                  and t - max(self._armed_at, self._landed_since) >= preflight):
+                self.disarm("no take-off")
+
+    def _inner(self, dt: float) -> None:
+        p = self.phys
+        if not self.armed:
+            p.commands = (0.0, 0.0, 0.0, 0.0)
+            return
+        wx, wy, wz = p.wx, p.wy, p.wz
+        if self._q_sp is not None:
+            sp = self.att_ctrl.update((p.qw, p.qx, p.qy, p.qz), self._q_sp, self._ff)
+        else:
+            sp = self._rate_sp
+        if self._rate_override is not None:
+            sp, self._rate_override = self._rate_override, None
+        self._rate_sp_used = sp
+        integrate = not p.landed and not self.mixer.saturated
+        ax, ay, az = self.rate_ctrl.update((wx, wy, wz), sp, dt, integrate)
+        jx, jy, jz = self._j
+        # Torque = J alpha + w x J w (cancels the gyroscopic coupling).
+        torque = (jx * ax + (jz - jy) * wy * wz, jy * ay + (jx - jz) * wz * wx,
+                  jz * az + (jy - jx) * wx * wy)
+        p.commands = self.mixer.mix(self._thrust_sp, torque, True)
+
+    # ---- outputs -----------------------------------------------------------------------
+    def drain_status_texts(self) -> list[StatusText]:
+        out, self._texts = self._texts, []
+        return out
+
+    def landed_state(self) -> LandedState:
+        if self.phys.landed:
+            return LandedState.ON_GROUND
+        return LandedState.IN_AIR
+
+    def status(self) -> VehicleStatus:
+        base, custom, name = self._mode_status()
+        if self.armed:
+            base |= MAV_MODE_FLAG_SAFETY_ARMED
+        return VehicleStatus(self.autopilot_type, base, custom,
+                             MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY,
+                             self.landed_state(), self.armed, name)
+
+    def position_estimate(self) -> tuple[float, float, float] | None:
+        """Local position estimate now (NED, m), or None while it is invalid."""
+        p = self.phys
+        return self.vision.position(p.t, (p.vx, p.vy, p.vz), self._position_timeout())
+
+    def _position_timeout(self) -> float:
+        return 5.0
+
+    def _vision_delay(self) -> float:
+        """Delay (s) the estimator assumes between a pose's measurement and its arrival."""
+        return 0.0
+
+    def estimate(self) -> Estimate:
+        p = self.phys
+        pos = self.position_estimate()
+        vel = (p.vx, p.vy, p.vz) if pos is not None else None
+        return Estimate(p.t, (p.qw, p.qx, p.qy, p.qz), (p.wx, p.wy, p.wz), pos, vel)
+
+    def imu(self) -> ImuSample:
+        """Specific force and rates in body FRD with white noise (HIGHRES_IMU)."""
+        p = self.phys
+        g = p.cfg.gravity
+        ax, ay, az = p.accel
+        fx, fy, fz = ax, ay, az - g  # specific force in NED
+        qw, qx, qy, qz = p.qw, p.qx, p.qy, p.qz
+        # R^T f, inline (called at telemetry rate only, but keeps the sample cheap).
+        bx = (1 - 2 * (qy * qy + qz * qz)) * fx + 2 * (qx * qy + qw * qz) * fy + 2 * (qx * qz - qw * qy) * fz
+        by = 2 * (qx * qy - qw * qz) * fx + (1 - 2 * (qx * qx + qz * qz)) * fy + 2 * (qy * qz + qw * qx) * fz
+        bz = 2 * (qx * qz + qw * qy) * fx + 2 * (qy * qz - qw * qx) * fy + (1 - 2 * (qx * qx + qy * qy)) * fz
+        n = self.cfg.imu_noise
+        gs, asd = n.gyro_std, n.accel_std
+        r = self._rng.gauss
+        return ImuSample(p.t, (bx + r(0, asd), by + r(0, asd), bz + r(0, asd)),
+                         (p.wx + r(0, gs), p.wy + r(0, gs), p.wz + r(0, gs)))
+
+    def attitude_target(self) -> AttitudeSetpointEcho:
+        """ATTITUDE_TARGET echo of what the controllers are tracking."""
+        rates = self._rate_sp_used
+        if self._q_sp is not None:
+            return AttitudeSetpointEcho(0, tuple(self._q_sp), rates, self._thrust_sp)
+        return AttitudeSetpointEcho(128, (1.0, 0.0, 0.0, 0.0), rates, self._thrust_sp)
+
+    # ---- helpers for profiles ----------------------------------------------------------
+    def _yaw(self) -> float:
+        p = self.phys
+        return math.atan2(2 * (p.qw * p.qz + p.qx * p.qy), 1 - 2 * (p.qy * p.qy + p.qz * p.qz))
+
+    def _hold_position(self, dt: float, target, yaw: float, hover: float, tilt_max: float,
+                       velocity_ff=(0.0, 0.0, 0.0)) -> None:
+        """Position/velocity control to target (NaN axes: velocity only) with the estimate."""
+        p = self.phys
+        pos = self.position_estimate()
+        if pos is None:
+            pos = (float("nan"),) * 3
+            target = (float("nan"),) * 3
+        q, thr = self.pos_ctrl.update(dt, pos, (p.vx, p.vy, p.vz), target, velocity_ff,
+                                      yaw, hover, tilt_max)
+        self._q_sp, self._ff, self._thrust_sp = q, (0.0, 0.0, 0.0), thr
+
+    def _level(self, dt: float, climb: float, yaw: float, hover: float) -> None:
+        """Level at heading yaw (rad) with a climb-rate demand (m/s up) flown on the
+        inertial vertical velocity: what both stacks do without a position."""
+        p = self.phys
+        self._q_sp = tuple(float(v) for v in euler_to_quat(0.0, 0.0, yaw))
+        self._ff = (0.0, 0.0, 0.0)
+        self._thrust_sp = self.pos_ctrl.climb_thrust(dt, p.vz, climb, hover,
+                                                     1 - 2 * (p.qx * p.qx + p.qy * p.qy))
+
+    def _land(self, dt: float, speed: float, target, yaw: float, hover: float,
+              tilt_max: float):
+        """Descend at speed (m/s) over target's horizontal position (or where it is), or
+        level without a position. Returns the horizontal target kept."""
+        pos = self.position_estimate()
+        if pos is None:
+            self._level(dt, -speed, yaw, hover)
+            return target
+        tgt = target or pos
+        self._hold_position(dt, (tgt[0], tgt[1], float("nan")), yaw, hover, tilt_max,
+                            (0.0, 0.0, speed))
+        return tgt
+
+    def stopping_point(self, decel: float = 3.0):
+        """Where the vehicle comes to rest braking at decel m/s^2 horizontally from the
+        estimate (PX4 Navigator::calculate_breaking_stop with MPC_ACC_HOR, ArduPilot
+        get_stopping_point_xy); None without a position."""
+        pos = self.position_estimate()
+        if pos is None:
+            return None
+        p = self.phys
+        k = math.hypot(p.vx, p.vy) / (2.0 * decel)
+        return (pos[0] + p.vx * k, pos[1] + p.vy * k, pos[2])
+
+    def _idle_on_ground(self) -> None:
+        """Armed on the ground with no take-off demanded: level, idle thrust."""
+        self._q_sp = tuple(float(v) for v in euler_to_quat(0.0, 0.0, self._yaw()))
+        self._ff = (0.0, 0.0, 0.0)
+        self._thrust_sp = 0.0
+        self.rate_ctrl.integral = [0.0, 0.0, 0.0]

@@ -1,0 +1,129 @@
+"""`flatfield plant` / `python -m sitl_plant`: run emulated vehicles and a NatNet mocap server.
+
+With no arguments: one PX4-profile vehicle (sysid 1) talking MAVLink 2 over UDP from
+127.0.0.1:14580 to 127.0.0.1:14540 (where an offboard client listens, as with PX4 SITL),
+and a NatNet 4.1 server on 127.0.0.1 (command port 1510, data 1511, unicast to clients
+that connect) streaming the vehicles as rigid bodies at 120 Hz. Runs until SIGINT or
+SIGTERM.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+
+from .autopilot import CoreConfig
+from .natnet import NatNetConfig
+from .runner import Plant, PlantConfig
+
+log = logging.getLogger("sitl_plant")
+
+
+def _version(text: str) -> tuple[int, int]:
+    try:
+        major, minor = (int(v) for v in text.split("."))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"NatNet version {text!r}: expected MAJOR.MINOR")
+    return major, minor
+
+
+def _key(text: str) -> bytes:
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise argparse.ArgumentTypeError("signing key: 64 hex digits (32 bytes)")
+    return key
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.description = __doc__.split("\n\n")[0]
+    a = parser.add_argument
+    a("--autopilot", choices=("px4", "ardupilot"), default="px4",
+      help="autopilot profile to emulate (default px4)")
+    a("--vehicles", type=int, default=1, metavar="N",
+      help="number of vehicles; vehicle i gets sysid 1+i, MAVLink ports +i, mocap id 1+i")
+    a("--mavlink", default="udp://127.0.0.1:14540", metavar="URL",
+      help="udp://HOST:PORT[?local=LPORT] (send to PORT from LPORT, default PORT+40) or "
+           "tcp://HOST:PORT (listen); default udp://127.0.0.1:14540")
+    a("--signing-key", type=_key, metavar="HEX",
+      help="MAVLink 2 signing key (64 hex digits): sign everything, refuse unsigned input")
+    a("--natnet", default="127.0.0.1:1510:1511", metavar="HOST:CMD:DATA",
+      help="NatNet server address and ports (default 127.0.0.1:1510:1511); 'off' disables")
+    a("--natnet-multicast", nargs="?", const="239.255.42.99", metavar="GROUP",
+      help="also stream frames to a multicast group (default 239.255.42.99)")
+    a("--natnet-version", type=_version, default=(4, 1), metavar="M.m",
+      help="NatNet bitstream version: 3.0, 3.1, 4.0 or 4.1 (default 4.1)")
+    a("--mocap-rate", type=float, default=120.0, metavar="HZ", help="mocap frame rate (120)")
+    a("--mocap-noise", type=float, nargs=2, default=(0.0002, 0.001), metavar=("M", "RAD"),
+      help="1-sigma position (m) and attitude (rad) noise (default 0.0002 0.001)")
+    a("--mocap-latency", type=float, nargs=2, default=(0.005, 0.0005), metavar=("S", "JITTER"),
+      help="exposure-to-transmit latency and its 1-sigma jitter, s (default 0.005 0.0005)")
+    a("--mocap-dropout", type=float, nargs=3, default=(0.0, 0.0, 10), metavar=("P", "PBURST", "N"),
+      help="per-frame drop probability, burst start probability, burst length in frames")
+    a("--mocap-lost", type=float, nargs=2, default=(0.0, 0.5), metavar=("P", "S"),
+      help="per-frame probability that a body loses tracking, and for how long (s)")
+    a("--speedup", type=float, default=1.0, metavar="X",
+      help="plant time runs X times faster than the wall clock (default 1)")
+    a("--physics-rate", type=float, default=1000.0, metavar="HZ", help="physics rate (1000)")
+    a("--truth", metavar="FILE", help="record ground truth (CSV, 100 Hz) to FILE")
+    a("--truth-rate", type=float, default=100.0, metavar="HZ", help="truth sample rate (100)")
+    a("--seed", type=int, default=1, help="seed of the sensor and mocap noise")
+    a("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+
+def config_from_args(args: argparse.Namespace) -> PlantConfig:
+    natnet = None
+    if args.natnet != "off":
+        try:
+            host, cmd, data = args.natnet.rsplit(":", 2)
+            cmd_port, data_port = int(cmd), int(data)
+        except ValueError:
+            raise SystemExit(f"--natnet {args.natnet!r}: expected HOST:CMD_PORT:DATA_PORT or off")
+        natnet = NatNetConfig(
+            host=host, command_port=cmd_port, data_port=data_port,
+            multicast=args.natnet_multicast is not None,
+            multicast_group=args.natnet_multicast or "239.255.42.99",
+            version=args.natnet_version, rate_hz=args.mocap_rate,
+            position_noise=args.mocap_noise[0], attitude_noise=args.mocap_noise[1],
+            latency=args.mocap_latency[0], jitter=args.mocap_latency[1],
+            dropout=args.mocap_dropout[0], burst_probability=args.mocap_dropout[1],
+            burst_frames=int(args.mocap_dropout[2]), lost_tracking_probability=args.mocap_lost[0],
+            lost_tracking_duration=args.mocap_lost[1], seed=args.seed)
+    return PlantConfig(autopilot=args.autopilot, vehicles=args.vehicles, mavlink=args.mavlink,
+                       natnet=natnet, physics_rate_hz=args.physics_rate, speedup=args.speedup,
+                       truth_path=args.truth, truth_rate_hz=args.truth_rate,
+                       signing_key=args.signing_key, core=CoreConfig(seed=args.seed))
+
+
+async def _main(cfg: PlantConfig) -> None:
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, lambda s=sig: (log.info("%s: stopping", s.name), stop.set()))
+    plant = Plant(cfg)
+    try:
+        await plant.start()
+        log.info("plant running (%d x %s, physics %g Hz, %gx real time); Ctrl-C stops",
+                 cfg.vehicles, cfg.autopilot, cfg.physics_rate_hz, cfg.speedup)
+        await plant.run(stop)
+    finally:
+        await plant.close()
+        log.info("plant stopped")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        cfg = config_from_args(args)
+    except ValueError as exc:
+        log.error("%s", exc)
+        return 2
+    try:
+        asyncio.run(_main(cfg))
+    except OSError as exc:
+        log.error("cannot open a socket: %s", exc)
+        return 1
+    return 0
