@@ -1,0 +1,97 @@
+"""What differs between PX4 and ArduPilot, in one place (facts: PROTOCOLS.md §1).
+
+* PX4: SET_ATTITUDE_TARGET is honoured in OFFBOARD (main mode 6) only, after the
+  setpoint stream has run for a second; it takes quaternion + thrust (``type_mask`` 7,
+  or 3 to use the body yaw rate as feed-forward) or body rates + thrust (128), never
+  both (mask 0 publishes both branches in PX4 >= 1.15). Thrust is normalized collective.
+* ArduPilot Copter: honoured in GUIDED (4) / GUIDED_NOGPS (20); quaternion plus all
+  three body rates as feed-forward (mask 0) or rates only (128); mixed rate bits,
+  THROTTLE_IGNORE and non-unit quaternions are rejected; thrust is a climb rate unless
+  GUID_OPTIONS bit 3 (value 8) is set -- this service needs that bit. That thrust then
+  goes through ``set_throttle_out(thrust, apply_angle_boost=true)`` (mode_guided.cpp
+  ``angle_control_run``), which divides it by the cosine of the vehicle's current lean
+  angle (AC_AttitudeControl_Multi::get_throttle_boosted); :meth:`Flavour.wire` undoes
+  that, or every tilted tick would carry 1/cos(tilt) too much thrust (2 % at the limit
+  cycle's 11 deg, enough to pull the vehicle 8 cm inside the circle).
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from companion.values import Setpoint, SetpointForm
+
+__all__ = ["Flavour", "PX4", "ARDUPILOT", "flavour", "MAV_CMD_DO_SET_MODE",
+           "MAV_CMD_COMPONENT_ARM_DISARM", "MAV_CMD_NAV_LAND"]
+
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_NAV_LAND = 21
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_AUTOPILOT_PX4 = 12
+
+
+@dataclass(frozen=True)
+class Flavour:
+    name: str
+    offboard_modes: tuple  # custom modes in which our setpoints are obeyed
+    offboard_param2: float  # DO_SET_MODE param2 (custom main mode / mode number)
+    masks: dict  # SetpointForm -> type_mask
+    required_params: dict  # name -> (value, why)
+    angle_boost: bool = False  # the autopilot divides thrust by cos(current lean angle)
+    # Lag (s) between our attitude setpoint and the vehicle's attitude, per form. PX4
+    # uses no roll/pitch rate feed-forward with a quaternion target, so its attitude
+    # P loop (MC_ROLL_P 6.5: 0.15 s) plus rate loop and motors lag; with rate
+    # feed-forward (ArduPilot, or our own attitude loop in the rate form) the lag is
+    # the rate loop's alone, which its integrator removes. Measured in lockstep
+    # (radial bias against lead on the limit cycle).
+    leads: dict = dataclasses.field(default_factory=dict)
+
+    def lead(self, form: SetpointForm) -> float:
+        return self.leads.get(form, 0.0)
+
+    def type_mask(self, form: SetpointForm) -> int:
+        return self.masks[form]
+
+    def wire(self, sp: Setpoint, q_now) -> tuple[int, tuple, tuple, float]:
+        """SET_ATTITUDE_TARGET fields (type_mask, q, body_rates, thrust) for setpoint sp,
+        given the vehicle's current attitude q_now ([w, x, y, z] body-to-NED)."""
+        thrust = sp.thrust
+        if self.angle_boost:
+            w, x, y, z = q_now
+            cos_tilt = 1.0 - 2.0 * (x * x + y * y)  # R[2, 2]: body z against NED down
+            # ArduPilot clamps its divisor at 0.1 and fades the boost out beyond 84 deg.
+            thrust *= min(1.0, max(cos_tilt, 0.1))
+        return self.masks[sp.form], sp.q, sp.body_rates, thrust
+
+    def in_offboard(self, custom_mode: int) -> bool:
+        return self.mode_of(custom_mode) in self.offboard_modes
+
+    def mode_of(self, custom_mode: int) -> int:
+        # PX4 packs the main mode in bits 16-23 of HEARTBEAT.custom_mode.
+        return (custom_mode >> 16) & 0xFF if self.name == "px4" else custom_mode
+
+    def set_offboard(self) -> tuple[int, tuple]:
+        """COMMAND_LONG (command, 7 params) that switches to offboard / guided."""
+        return MAV_CMD_DO_SET_MODE, (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), self.offboard_param2,
+                                     0.0, 0.0, 0.0, 0.0, 0.0)
+
+
+PX4 = Flavour("px4", (6,), 6.0,
+              {SetpointForm.ATTITUDE: 3, SetpointForm.RATES: 128},
+              {"COM_OF_LOSS_T": (1.0, "offboard-loss timeout, s (our loop streams far faster)")},
+              leads={SetpointForm.ATTITUDE: 0.18})
+ARDUPILOT = Flavour("ardupilot", (4, 20), 20.0,
+                    {SetpointForm.ATTITUDE: 0, SetpointForm.RATES: 128},
+                    {"GUID_OPTIONS": (8, "bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate")},
+                    angle_boost=True)
+
+
+def flavour(name_or_autopilot) -> Flavour:
+    """By name ("px4", "ardupilot") or by HEARTBEAT.autopilot (12, 3)."""
+    if name_or_autopilot in ("px4", MAV_AUTOPILOT_PX4):
+        return PX4
+    if name_or_autopilot in ("ardupilot", MAV_AUTOPILOT_ARDUPILOTMEGA):
+        return ARDUPILOT
+    raise ValueError(f"unsupported autopilot {name_or_autopilot!r} (px4 or ardupilot)")

@@ -1,0 +1,273 @@
+"""The service's configuration: one schema, declared once, with unit, default and meaning.
+
+A TOML file (``/etc/flatfield/<vehicle>.toml``) overrides the embedded defaults section
+by section; every key is checked against this schema, so a typo or a bad value fails
+at start with the key named (``control.kx: must be >= 0, got -1``). ``flatfield
+companion --print-config`` writes the full annotated schema.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+__all__ = ["Config", "ConfigError", "load_config", "config_from_dict", "describe"]
+
+
+class ConfigError(ValueError):
+    pass
+
+
+def opt(default: Any, unit: str = "", doc: str = "", *, ge: float | None = None,
+        gt: float | None = None, le: float | None = None, choices: tuple | None = None):
+    meta = {"unit": unit, "doc": doc, "ge": ge, "gt": gt, "le": le, "choices": choices}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    id: str = opt("uav1", "", "vehicle id: zenoh key prefix flatfield/<id>/, log folder")
+    mass: float = opt(0.8, "kg", "take-off mass", gt=0)
+    inertia: tuple = opt((4.9e-3, 4.9e-3, 8.8e-3), "kg m^2", "FRD diagonal inertia")
+    hover_thrust: float = opt(0.5, "1", "normalized thrust that hovers (prior of the online estimate)", gt=0, le=1)
+    drag: float = opt(0.0, "1/s", "rotor drag: body x-y deceleration per m/s of airspeed (prior of the online estimate)", ge=0, le=2)
+    thrust_curve: str = opt("linear", "", "normalized thrust -> force: linear, or quadratic (force ~ u^2)",
+                            choices=("linear", "quadratic"))
+    max_thrust: float = opt(0.95, "1", "normalized thrust ceiling", gt=0, le=1)
+    min_thrust: float = opt(0.08, "1", "normalized thrust floor in flight", ge=0, le=1)
+    max_tilt_deg: float = opt(35.0, "deg", "tilt limit (vertical axis has priority)", gt=0, le=80)
+    max_rate: tuple = opt((3.5, 3.5, 2.0), "rad/s", "body-rate limits p, q, r")
+    max_speed: float = opt(3.0, "m/s", "speed limit for certification and entry", gt=0)
+    max_torque: tuple = opt((0.4, 0.4, 0.1), "N m", "torque authority about x, y, z (certification)")
+    max_body_accel: float = opt(40.0, "rad/s^2", "angular-acceleration limit (certification)", gt=0)
+    max_thrust_to_weight: float = opt(1.8, "1", "thrust-to-weight the field may demand", gt=1)
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    rate_hz: float = opt(200.0, "Hz", "control loop / SET_ATTITUDE_TARGET rate", gt=0, le=1000)
+    form: str = opt("attitude", "", "setpoint form: attitude (q + thrust [+ rates]) or rates (body rates + thrust)",
+                    choices=("attitude", "rates"))
+    kx: tuple = opt((6.0, 6.0, 8.0), "1/s^2", "position gain (NED x, y, z)")
+    kv: tuple = opt((4.0, 4.0, 5.0), "1/s", "velocity gain")
+    ki: tuple = opt((0.0, 0.0, 0.0), "1/s^3", "position integral gain (0: off)")
+    kr: tuple = opt((8.0, 8.0, 4.0), "1/s", "attitude gain of the rate form (rad/s per rad)")
+    feedforward: bool = opt(True, "", "flatness feed-forward (acceleration, attitude, body rates)")
+    lead: float = opt(-1.0, "s", "feed-forward lead for the autopilot's lag in turning to our attitude (jerk and snap terms); < 0: by autopilot and setpoint form (PX4 attitude 0.18 s, others 0)", ge=-1, le=0.5)
+    guidance: str = opt("estimate", "", "evaluate the field at the estimate, or at a virtual reference point",
+                        choices=("estimate", "virtual"))
+    virtual_leash: float = opt(0.3, "m", "virtual point: max distance it may run ahead of the vehicle", gt=0)
+    hover_estimation: bool = opt(True, "", "estimate the hover thrust online")
+    drag_estimation: bool = opt(True, "", "estimate the rotor drag online and compensate it")
+    hover_noise: float = opt(0.036, "1/s", "hover-thrust process noise (random walk)", gt=0)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    sigma_position: float = opt(0.002, "m", "mocap position noise (1 sigma)", gt=0)
+    sigma_attitude: float = opt(0.01, "rad", "mocap attitude noise (1 sigma)", gt=0)
+    accel_noise: float = opt(2.0, "m/s^2/sqrt(Hz)", "process noise: unmodelled acceleration", gt=0)
+    rate_noise: float = opt(5.0, "rad/s^2/sqrt(Hz)", "process noise: body-rate change", gt=0)
+    gate_chi2: float = opt(22.5, "1", "chi-square gate of a 6-D pose innovation (99.9%: 22.5)", gt=0)
+    coast_after: float = opt(0.05, "s", "no pose for this long: coasting", gt=0)
+    lost_after: float = opt(0.5, "s", "no pose for this long: lost", gt=0)
+    lost_sigma: float = opt(0.25, "m", "position sigma beyond which the estimate is lost", gt=0)
+
+
+@dataclass(frozen=True)
+class MocapConfig:
+    source: str = opt("natnet", "", "natnet or zenoh", choices=("natnet", "zenoh"))
+    server: str = opt("127.0.0.1", "", "NatNet server address")
+    local: str = opt("127.0.0.1", "", "local address for NatNet")
+    multicast: str = opt("", "", "NatNet multicast group ('' = unicast)")
+    command_port: int = opt(1510, "", "NatNet command port", gt=0)
+    data_port: int = opt(1511, "", "NatNet data port", gt=0)
+    rigid_body: int = opt(1, "", "rigid-body id of this vehicle")
+    axes: str = opt("y_up", "", "mocap axes: y_up (Motive default) or ned", choices=("y_up", "z_up", "ned"))
+    latency: float = opt(0.005, "s", "mocap pipeline latency (exposure to arrival)", ge=0)
+    forward: str = opt("vision", "", "forward to the autopilot as vision (VISION_POSITION_ESTIMATE), odometry, or none",
+                       choices=("vision", "odometry", "none"))
+    forward_hz: float = opt(50.0, "Hz", "forwarding rate", gt=0)
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    url: str = opt("udpin:127.0.0.1:14540", "", "MAVLink: udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, serial:DEV:BAUD")
+    autopilot: str = opt("auto", "", "auto (from HEARTBEAT), px4 or ardupilot", choices=("auto", "px4", "ardupilot"))
+    system_id: int = opt(1, "", "target system id", ge=1, le=255)
+    own_system_id: int = opt(1, "", "our system id", ge=1, le=255)
+    own_component_id: int = opt(191, "", "our component id (191: MAV_COMP_ID_ONBOARD_COMPUTER)", ge=1, le=255)
+    signing_key: str = opt("", "", "MAVLink 2 signing key file (32 bytes, mode 0600; '' = unsigned)")
+    command_retries: int = opt(5, "", "COMMAND_LONG retries before giving up", ge=1)
+    command_timeout: float = opt(0.5, "s", "wait for COMMAND_ACK per try", gt=0)
+    set_params: bool = opt(False, "", "set required autopilot parameters instead of refusing")
+    heartbeat_timeout: float = opt(1.5, "s", "no autopilot HEARTBEAT for this long: link lost", gt=0)
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    takeoff_altitude: float = opt(0.5, "m", "hover altitude above the take-off point", gt=0)
+    takeoff_speed: float = opt(0.5, "m/s", "mean climb speed", gt=0)
+    land_speed: float = opt(0.3, "m/s", "mean descent speed", gt=0)
+    entry_point: tuple = opt((), "m", "NED field entry point ([] = ahead of the hover point along the field)")
+    auto_follow: bool = opt(True, "", "take off and enter the field without a command")
+    yaw: str = opt("fixed", "", "yaw along the field: fixed or velocity", choices=("fixed", "velocity"))
+    yaw_fixed: float = opt(0.0, "rad", "heading for fixed yaw")
+    blend_time: float = opt(1.0, "s", "field change: reference blend time", ge=0)
+    on_stop: str = opt("land", "", "on SIGTERM: land or hold", choices=("land", "hold"))
+
+
+@dataclass(frozen=True)
+class FailsafeConfig:
+    geofence_min: tuple = opt((-3.0, -3.0, -2.5), "m", "NED box, lower corner")
+    geofence_max: tuple = opt((5.0, 5.0, 0.2), "m", "NED box, upper corner")
+    hold_on_coast: bool = opt(True, "", "mocap coasting -> hold on the estimate")
+    land_on_lost: bool = opt(True, "", "estimate lost -> autopilot land")
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    spec: str = opt("limit_cycle", "", "initial field: JSON file or bundled example name")
+    region_margin: float = opt(0.3, "m", "certification region: geofence shrunk by this margin", ge=0)
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    level: str = opt("info", "", "log level", choices=("debug", "info", "warning", "error"))
+    dir: str = opt("/var/lib/flatfield", "", "flight logs and tlogs (one folder per flight)")
+    keep_flights: int = opt(50, "", "flights kept (older ones deleted)", ge=1)
+
+
+@dataclass(frozen=True)
+class Config:
+    vehicle: VehicleConfig = dataclasses.field(default_factory=VehicleConfig)
+    control: ControlConfig = dataclasses.field(default_factory=ControlConfig)
+    estimator: EstimatorConfig = dataclasses.field(default_factory=EstimatorConfig)
+    mocap: MocapConfig = dataclasses.field(default_factory=MocapConfig)
+    link: LinkConfig = dataclasses.field(default_factory=LinkConfig)
+    flight: FlightConfig = dataclasses.field(default_factory=FlightConfig)
+    failsafe: FailsafeConfig = dataclasses.field(default_factory=FailsafeConfig)
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    log: LogConfig = dataclasses.field(default_factory=LogConfig)
+
+    def replace(self, **sections) -> Config:
+        return dataclasses.replace(self, **sections)
+
+
+def _check(value: Any, default: Any, meta: dict, key: str) -> Any:
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key}: must be true or false, got {value!r}")
+        return value
+    if isinstance(default, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key}: must be a number, got {value!r}")
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: must be finite, got {value!r}")
+        for b, ok, text in (("ge", value >= (meta["ge"] or 0), ">="),
+                            ("gt", value > (meta["gt"] or 0), ">"),
+                            ("le", value <= (meta["le"] or 0), "<=")):
+            if meta[b] is not None and not ok:
+                raise ConfigError(f"{key}: must be {text} {meta[b]:g}, got {value!r}")
+        if isinstance(default, int) and not isinstance(value, int):
+            raise ConfigError(f"{key}: must be an integer, got {value!r}")
+        return type(default)(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key}: must be a string, got {value!r}")
+        if meta["choices"] and value not in meta["choices"]:
+            raise ConfigError(f"{key}: must be one of {', '.join(meta['choices'])}, got {value!r}")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)) or (default and len(value) != len(default)) or (
+                not default and len(value) not in (0, 3)):
+            n = len(default) or 3
+            raise ConfigError(f"{key}: must be a list of {n} numbers, got {value!r}")
+        for i, v in enumerate(value):
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"{key}[{i}]: must be a finite number, got {v!r}")
+        return tuple(float(v) for v in value)
+    raise AssertionError(key)
+
+
+def config_from_dict(data: dict, base: Config | None = None) -> Config:
+    """Overlay ``data`` ({section: {key: value}}) on ``base`` (default: embedded)."""
+    base = base or Config()
+    if not isinstance(data, dict):
+        raise ConfigError("config must be a table of sections")
+    sections = {f.name: f for f in dataclasses.fields(Config)}
+    out = {}
+    for name, value in data.items():
+        if name not in sections:
+            raise ConfigError(f"{name}: unknown section (sections: {', '.join(sections)})")
+        if not isinstance(value, dict):
+            raise ConfigError(f"{name}: must be a table")
+        current = getattr(base, name)
+        fields = {f.name: f for f in dataclasses.fields(current)}
+        changes = {}
+        for key, v in value.items():
+            if key not in fields:
+                raise ConfigError(f"{name}.{key}: unknown key (keys: {', '.join(fields)})")
+            changes[key] = _check(v, getattr(current, key), fields[key].metadata, f"{name}.{key}")
+        out[name] = dataclasses.replace(current, **changes)
+    cfg = dataclasses.replace(base, **out)
+    _cross_checks(cfg)
+    return cfg
+
+
+def _cross_checks(cfg: Config) -> None:
+    v, e, f = cfg.vehicle, cfg.estimator, cfg.failsafe
+    if v.min_thrust >= v.max_thrust:
+        raise ConfigError("vehicle.min_thrust: must be below vehicle.max_thrust")
+    if not v.min_thrust < v.hover_thrust < v.max_thrust:
+        raise ConfigError("vehicle.hover_thrust: must lie between min_thrust and max_thrust")
+    if e.lost_after <= e.coast_after:
+        raise ConfigError("estimator.lost_after: must exceed estimator.coast_after")
+    if any(lo >= hi for lo, hi in zip(f.geofence_min, f.geofence_max)):
+        raise ConfigError("failsafe.geofence_min: must be below geofence_max on every axis")
+    if any(x <= 0 for x in v.inertia) or any(x <= 0 for x in v.max_rate):
+        raise ConfigError("vehicle.inertia / vehicle.max_rate: must be > 0")
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Embedded defaults, overlaid with the TOML file at ``path`` (if given)."""
+    if path is None:
+        return Config()
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: {exc}") from None
+    return config_from_dict(data)
+
+
+def describe(cfg: Config | None = None) -> str:
+    """The whole schema as annotated TOML (every key with unit, meaning, value)."""
+    cfg = cfg or Config()
+    lines = ["# flatfield companion configuration: every key, with its unit and default.", ""]
+    for sec in dataclasses.fields(cfg):
+        lines.append(f"[{sec.name}]")
+        obj = getattr(cfg, sec.name)
+        for f in dataclasses.fields(obj):
+            m = f.metadata
+            unit = f" [{m['unit']}]" if m["unit"] else ""
+            lines.append(f"# {m['doc']}{unit}")
+            lines.append(f"{f.name} = {_toml(getattr(obj, f.name))}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _toml(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, tuple):
+        return "[" + ", ".join(_toml(x) for x in v) + "]"
+    return repr(v)

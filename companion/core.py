@@ -1,0 +1,259 @@
+"""FlightCore: one vehicle's pure flight logic, stepped by the shell (or a lockstep sim).
+
+Inputs (each stamped with companion time): mocap poses, autopilot telemetry, IMU
+samples, operator commands, field changes. Output per control tick: the setpoint to
+stream (or none), the actions to ask of the autopilot, and the tick's log record.
+No sockets, clocks or threads: the same code runs under asyncio and in lockstep.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.config import Config
+from companion.control import Gains, SE3Controller, ThrustModel, VehicleModel
+from companion.estimator import Estimator, EstimatorParams
+from companion.guidance import FieldGuidance, hold_reference, trajectory_reference
+from companion.drag import DragEstimator
+from companion.hover import HoverThrustEstimator
+from companion.supervisor import FLYING, Action, Supervisor
+from companion.trajectory import Polynomial, entry, rest_to_rest
+from companion.values import (Estimate, FlightMode, Health, MocapPose, Reference, Setpoint,
+                              SetpointForm, TickLog, Transition, VehicleTelemetry)
+from fields.certification import Limits
+from fields.field import Field
+from fields.flatness import G0, YawMode
+from fields.rotation import quat_to_euler, quat_to_matrix
+
+__all__ = ["FlightCore", "TickOutput"]
+
+TOUCHDOWN_SPEED = 0.25  # m/s: final descent once the landing trajectory has ended
+HOVER_SETTLE = 1.0  # s in hover before entering the field on its own
+
+
+@dataclass
+class TickOutput:
+    setpoint: Setpoint | None
+    actions: list
+    log: TickLog
+    transitions: list = field(default_factory=list)
+
+
+def limits_of(cfg: Config) -> Limits:
+    v = cfg.vehicle
+    return Limits(mass=v.mass, inertia=v.inertia, g=G0, max_speed=v.max_speed,
+                  max_thrust_to_weight=v.max_thrust_to_weight,
+                  max_tilt=math.radians(v.max_tilt_deg), max_body_rate=min(v.max_rate),
+                  max_body_accel=v.max_body_accel, max_torque=v.max_torque)
+
+
+class FlightCore:
+    def __init__(self, cfg: Config, field_: Field | None = None) -> None:
+        self.cfg = cfg
+        v, c, e = cfg.vehicle, cfg.control, cfg.estimator
+        self.mass, self.inertia = v.mass, v.inertia
+        self.limits = limits_of(cfg)
+        self.estimator = Estimator(EstimatorParams(
+            mass=v.mass, sigma_position=e.sigma_position, sigma_attitude=e.sigma_attitude,
+            accel_noise=e.accel_noise, rate_noise=e.rate_noise, gate_chi2=e.gate_chi2,
+            coast_after=e.coast_after, lost_after=e.lost_after, lost_sigma=e.lost_sigma))
+        self.hover = HoverThrustEstimator(v.hover_thrust, v.thrust_curve, c.hover_noise)
+        self.drag = DragEstimator(prior=v.drag)
+        self.controller = SE3Controller(
+            Gains(c.kx, c.kv, c.ki, c.kr),
+            VehicleModel(v.mass, math.radians(v.max_tilt_deg), v.max_rate),
+            ThrustModel(v.thrust_curve, v.min_thrust, v.max_thrust),
+            SetpointForm(c.form), c.feedforward, max(c.lead, 0.0))
+        f = cfg.failsafe
+        self.supervisor = Supervisor(f.geofence_min, f.geofence_max, f.hold_on_coast,
+                                     f.land_on_lost, cfg.link.heartbeat_timeout)
+        self.yaw = YawMode(cfg.flight.yaw, cfg.flight.yaw_fixed)
+        self.field = field_
+        self.field_version = 1 if field_ is not None else 0
+        self.guidance: FieldGuidance | None = None
+        self.telemetry = VehicleTelemetry()
+        self.want_flight = cfg.flight.auto_follow
+        self.trajectory: Polynomial | None = None
+        self.hold_point: tuple | None = None
+        self.hold_yaw = 0.0
+        self.ground_z: float | None = None
+        self.last_t: float | None = None
+        self.last_setpoint: Setpoint | None = None
+        self._phase: FlightMode | None = None
+
+    def set_autopilot(self, flavour) -> None:
+        """The autopilot is known (configured, or from its HEARTBEAT): take its lag as
+        the controller's lead unless the configuration fixes one."""
+        if self.cfg.control.lead < 0:
+            self.controller.lead = flavour.lead(self.controller.form)
+
+    # -- inputs ------------------------------------------------------------------------
+    def on_pose(self, pose: MocapPose) -> str:
+        return self.estimator.add_pose(pose)
+
+    def on_telemetry(self, tel: VehicleTelemetry) -> None:
+        self.telemetry = tel
+        if tel.body_rates is not None:
+            self.estimator.add_rates(tel.t, tel.body_rates)
+
+    def on_imu(self, t: float, accel_body) -> None:
+        """Specific force (m/s^2, FRD) from the autopilot's IMU: feeds the hover-thrust
+        estimate while flying with an unsaturated command."""
+        sp = self.last_setpoint
+        if (sp is None or sp.saturated or not self.cfg.control.hover_estimation
+                or self.supervisor.mode not in FLYING or self.telemetry.landed):
+            return
+        est = self.estimator.estimate(t)
+        R = quat_to_matrix(est.q)
+        a_z = float(R[2] @ np.asarray(accel_body, dtype=float)) + G0
+        self.hover.update(0.01, sp.thrust, float(R[2, 2]), a_z)
+        if self.cfg.control.drag_estimation:
+            self.drag.update(0.01, R.T @ np.asarray(est.velocity), accel_body)
+
+    def command(self, t: float, name: str) -> tuple[bool, str]:
+        if name in ("arm", "takeoff", "follow"):
+            self.want_flight = True
+        return self.supervisor.request(t, name)
+
+    def set_field(self, field_: Field, version: int) -> None:
+        self.field = field_
+        self.field_version = version
+        if self.supervisor.mode is FlightMode.FOLLOW:
+            self._start_follow(self.estimator.estimate(self.last_t or 0.0))
+
+    # -- the tick ----------------------------------------------------------------------
+    def tick(self, t: float) -> TickOutput:
+        dt = 0.0 if self.last_t is None else max(t - self.last_t, 0.0)
+        self.last_t = t
+        est = self.estimator.estimate(t)
+        if self.ground_z is None and est.health is Health.FRESH and self.telemetry.landed:
+            self.ground_z = est.position[2]
+        n_before = len(self.supervisor.transitions)
+        actions = self.supervisor.step(t, est, self.telemetry, self.want_flight)
+        self._phase_logic(t, est, actions)
+        mode = self.supervisor.mode
+        ref = self._reference(t, est, dt)
+        sp = None
+        if self.supervisor.autopilot_landing or mode is FlightMode.CONNECTING:
+            sp = None  # the autopilot is in charge: our setpoints would not be trusted
+        elif mode in FLYING and ref is not None and self.telemetry.armed:
+            sp = self.controller.update(est, ref, self.hover.value, dt, self.drag.value).setpoint
+        else:
+            sp = self._idle(est)
+        if sp is not None:
+            self.estimator.set_thrust(t, sp.thrust_n if self.telemetry.armed else 0.0)
+        self.last_setpoint = sp
+        log = TickLog(t, mode, self.field_version, est, ref, sp,
+                      {"hover_thrust": self.hover.value, "drag": self.drag.value})
+        return TickOutput(sp, actions, log, self.supervisor.transitions[n_before:])
+
+    # -- phases ------------------------------------------------------------------------
+    def _phase_logic(self, t: float, est: Estimate, actions: list) -> None:
+        sup = self.supervisor
+        mode = sup.mode
+        if mode is FlightMode.TAKEOFF and self.trajectory is not None and t >= self.trajectory.t_end:
+            sup.go(t, FlightMode.HOVER, "take-off complete")
+        elif mode is FlightMode.HOVER and self.want_flight and self.field is not None and (
+                t - sup.since >= HOVER_SETTLE and self.cfg.flight.auto_follow):
+            sup.go(t, FlightMode.ENTRY, "hover settled: entering the field")
+        elif mode is FlightMode.ENTRY and self.trajectory is not None and t >= self.trajectory.t_end:
+            sup.go(t, FlightMode.FOLLOW, "on the field")
+        elif (mode is FlightMode.LAND and not sup.autopilot_landing and self.trajectory is not None
+              and t >= self.trajectory.t_end and self.telemetry.landed):
+            actions.append(Action.DISARM)
+            if not self.telemetry.armed:
+                sup.go(t, FlightMode.DISARMED, "landed and disarmed")
+                self.want_flight = False
+        mode = sup.mode
+        if mode is self._phase:
+            return
+        self._phase = mode
+        heading = float(quat_to_euler(np.asarray(est.q))[2])
+        if mode is FlightMode.TAKEOFF:
+            self.controller.reset()
+            p0 = np.array(est.position)
+            p1 = p0 + [0.0, 0.0, -self.cfg.flight.takeoff_altitude]
+            self.hold_yaw = heading
+            self.trajectory = rest_to_rest(t, p0, p1, heading, heading, self.limits,
+                                           self.cfg.flight.takeoff_speed)
+        elif mode is FlightMode.HOVER:
+            self.hold_point = tuple(self.trajectory.sample(t).derivs[0]) if self.trajectory else est.position
+            self.hold_yaw = heading
+        elif mode is FlightMode.ENTRY:
+            self.trajectory = self._entry(t, est, heading)
+            if self.trajectory is None:
+                sup.go(t, FlightMode.HOLD, "no feasible entry into the field within the "
+                                           "vehicle limits: hold", failsafe=True)
+        elif mode is FlightMode.FOLLOW:
+            self._start_follow(est)
+        elif mode is FlightMode.HOLD:
+            self.hold_point = sup.clamp_to_fence(est.position)
+            self.hold_yaw = heading
+        elif mode is FlightMode.LAND and not sup.autopilot_landing:
+            ground = self.ground_z if self.ground_z is not None else 0.0
+            p0 = np.array(est.position)
+            p1 = np.array([p0[0], p0[1], ground - 0.1])
+            self.trajectory = rest_to_rest(t, p0, p1, heading, heading, self.limits,
+                                           self.cfg.flight.land_speed)
+            self.hold_yaw = heading
+
+    def _entry(self, t: float, est: Estimate, heading: float) -> Polynomial | None:
+        if self.field is None:
+            return None
+        p0 = self.hold_point or est.position
+        return entry(t, p0, heading, self.field, lambda d: self._field_yaw(d, heading),
+                     self.limits, self.cfg.flight.entry_point or None)
+
+    def _field_yaw(self, d: np.ndarray, heading: float) -> tuple:
+        if self.yaw.kind == "fixed":
+            return (self.yaw.psi, 0.0, 0.0)
+        from fields.flatness import velocity_yaw
+
+        return tuple(float(x) for x in velocity_yaw(d, heading, self.yaw.min_speed))
+
+    def _start_follow(self, est: Estimate) -> None:
+        heading = float(quat_to_euler(np.asarray(est.q))[2])
+        c = self.cfg.control
+        self.guidance = FieldGuidance(self.field, self.yaw, self.mass, self.inertia, G0,
+                                      virtual=c.guidance == "virtual", leash=c.virtual_leash)
+        self.guidance.start(est, heading)
+
+    def _reference(self, t: float, est: Estimate, dt: float) -> Reference | None:
+        mode = self.supervisor.mode
+        m, J = self.mass, self.inertia
+        if mode in (FlightMode.TAKEOFF, FlightMode.ENTRY) and self.trajectory is not None:
+            return trajectory_reference(self.trajectory, t, m, J, G0)
+        if mode is FlightMode.LAND and self.trajectory is not None:
+            if t <= self.trajectory.t_end:
+                return trajectory_reference(self.trajectory, t, m, J, G0)
+            # Past the trajectory: keep descending slowly until the ground stops us.
+            p = list(self.trajectory.sample(self.trajectory.t_end).derivs[0])
+            p[2] += TOUCHDOWN_SPEED * (t - self.trajectory.t_end)
+            return dataclasses.replace(hold_reference(p, self.hold_yaw, m, J, G0),
+                                       velocity=(0.0, 0.0, TOUCHDOWN_SPEED))
+        if mode is FlightMode.FOLLOW and self.guidance is not None:
+            ref = self.guidance.reference(est, dt)
+            if ref is None:
+                self.supervisor.go(t, FlightMode.HOLD, "field undefined at the vehicle: hold",
+                                   failsafe=True)
+                self._phase_logic(t, est, [])
+                return hold_reference(self.hold_point, self.hold_yaw, m, J, G0)
+            return ref
+        if mode in (FlightMode.HOVER, FlightMode.HOLD, FlightMode.YIELDED) and self.hold_point is not None:
+            return hold_reference(self.hold_point, self.hold_yaw, m, J, G0)
+        if mode in FLYING:
+            return hold_reference(est.position, self.hold_yaw, m, J, G0)
+        return None
+
+    def _idle(self, est: Estimate) -> Setpoint:
+        """On the ground (or before control): level at the current heading, idle thrust.
+        Streaming it is also PX4's proof of life before the switch to offboard."""
+        from fields.rotation import euler_to_quat_parts
+
+        heading = float(quat_to_euler(np.asarray(est.q))[2])
+        q = euler_to_quat_parts(0.0, 0.0, heading, math)
+        u = self.cfg.vehicle.min_thrust if self.telemetry.armed else 0.0
+        return Setpoint(q, (0.0, 0.0, 0.0), u, 0.0, self.controller.form)

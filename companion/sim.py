@@ -1,0 +1,153 @@
+"""Lockstep simulation: the companion's FlightCore and the bundled plant's core stepped
+together in one process, no sockets, faster than real time and deterministic.
+
+The plant is the same `sitl_plant.Vehicle` the UDP tests fly; mocap poses are sampled
+from its ground truth with noise and latency as a mocap system would deliver them, the
+companion forwards them to the autopilot as external vision, and every figure is taken
+from the plant's truth -- never from the companion's own estimate.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.autopilot import MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_NAV_LAND, flavour
+from companion.config import Config
+from companion.core import FlightCore
+from companion.supervisor import Action
+from companion.values import FlightMode, MocapPose, VehicleTelemetry
+from fields.field import Field
+from fields.rotation import axis_angle_to_quat, quat_multiply
+from sitl_plant.values import AttitudeTarget, Command, ExternalPose, LandedState, PoseSource
+from sitl_plant.vehicle import Vehicle
+
+__all__ = ["MocapModel", "LockstepSim", "SimResult"]
+
+
+@dataclass(frozen=True)
+class MocapModel:
+    rate_hz: float = 120.0
+    sigma_position: float = 0.001  # m
+    sigma_attitude: float = 0.002  # rad
+    latency: float = 0.005  # s
+    dropouts: tuple = ()  # (start, end) intervals with no frames
+
+
+@dataclass
+class SimResult:
+    t: np.ndarray  # truth sample times, s
+    position: np.ndarray  # (N, 3) NED m, truth
+    velocity: np.ndarray
+    q: np.ndarray
+    modes: list  # flight mode per truth sample
+    transitions: list
+    setpoints: int
+    ticks: list = field(default_factory=list)  # TickLog per control tick (if kept)
+    hover_thrust: np.ndarray | None = None
+
+
+class LockstepSim:
+    def __init__(self, cfg: Config, field_: Field | None, profile: str = "px4",
+                 mocap: MocapModel | None = None, seed: int = 0, start=(0.0, 0.0, 0.0),
+                 plant: Vehicle | None = None, keep_ticks: bool = False) -> None:
+        self.cfg = cfg
+        self.core = FlightCore(cfg, field_)
+        self.plant = plant or Vehicle(profile=profile, position=tuple(start))
+        self.flavour = flavour(profile)
+        self.core.set_autopilot(self.flavour)
+        self.mocap = mocap or MocapModel()
+        self.rng = np.random.default_rng(seed)
+        self.keep_ticks = keep_ticks
+        self.forward_dt = 1.0 / cfg.mocap.forward_hz
+        self.tick_dt = 1.0 / cfg.control.rate_hz
+        self._queue: deque = deque()
+        self.setpoints = 0
+        self._seq = 0
+
+    def _mocap_frame(self, t: float) -> None:
+        if any(a <= t < b for a, b in self.mocap.dropouts):
+            return
+        tr = self.plant.truth()
+        m = self.mocap
+        p = np.array(tr.position) + self.rng.normal(0.0, m.sigma_position, 3)
+        q = quat_multiply(np.array(tr.q), axis_angle_to_quat(self.rng.normal(0.0, m.sigma_attitude, 3)))
+        self._seq += 1
+        self._queue.append((t + m.latency, MocapPose(t, tuple(p), tuple(q), self._seq, True, 0.0, t + m.latency)))
+
+    def _telemetry(self, t: float) -> VehicleTelemetry:
+        tel = self.plant.telemetry()
+        st = tel.status
+        return VehicleTelemetry(t=t, armed=st.armed, in_offboard=self.flavour.in_offboard(st.custom_mode),
+                                landed=st.landed_state == LandedState.ON_GROUND, mode_name=st.mode_name,
+                                body_rates=tuple(tel.estimate.rates), q=tuple(tel.estimate.q),
+                                heartbeat_age=0.0)
+
+    def _act(self, action: str) -> None:
+        sysid = self.plant.sysid
+        if action == Action.START_OFFBOARD:
+            cmd, params = self.flavour.set_offboard()
+        elif action == Action.ARM:
+            cmd, params = MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)
+        elif action == Action.DISARM:
+            cmd, params = MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0)
+        elif action == Action.AUTOPILOT_LAND:
+            cmd, params = MAV_CMD_NAV_LAND, (0.0,) * 7
+        else:
+            raise AssertionError(action)
+        self.plant.command(Command(cmd, tuple(float(x) for x in params), target_system=sysid))
+
+    def run(self, duration: float, truth_hz: float = 100.0, on_tick=None) -> SimResult:
+        """Fly for ``duration`` s; ``on_tick(sim, t)`` may inject commands or fields."""
+        dt = 0.001
+        plant, core = self.plant, self.core
+        next_mocap = next_tick = next_fwd = next_tel = next_truth = plant.t
+        ts, pos, vel, qs, modes, hover, ticks = [], [], [], [], [], [], []
+        last_pose = None
+        n = int(round(duration / dt))
+        for _ in range(n):
+            t = plant.t
+            if t >= next_mocap:
+                self._mocap_frame(t)
+                next_mocap += 1.0 / self.mocap.rate_hz
+            while self._queue and self._queue[0][0] <= t:
+                _, pose = self._queue.popleft()
+                core.on_pose(pose)
+                last_pose = pose
+            if last_pose is not None and t >= next_fwd:
+                plant.external_pose(ExternalPose(PoseSource.VISION_POSITION_ESTIMATE,
+                                                 int(last_pose.t * 1e6), last_pose.position, last_pose.q))
+                next_fwd += self.forward_dt
+            if t >= next_tel:
+                core.on_telemetry(self._telemetry(t))
+                core.on_imu(t, plant.imu().accel)
+                next_tel += 0.01
+            if t >= next_tick:
+                if on_tick is not None:
+                    on_tick(self, t)
+                out = core.tick(t)
+                for a in out.actions:
+                    self._act(a)
+                sp = out.setpoint
+                if sp is not None:
+                    mask, q, rates, thrust = self.flavour.wire(sp, out.log.estimate.q)
+                    plant.set_attitude_target(AttitudeTarget(mask, q, rates, thrust,
+                                                             int(t * 1000), plant.sysid, 1))
+                    self.setpoints += 1
+                if self.keep_ticks:
+                    ticks.append(out.log)
+                next_tick += self.tick_dt
+            if t >= next_truth:
+                tr = plant.truth()
+                ts.append(tr.t)
+                pos.append(tr.position)
+                vel.append(tr.velocity)
+                qs.append(tr.q)
+                modes.append(core.supervisor.mode)
+                hover.append(core.hover.value)
+                next_truth += 1.0 / truth_hz
+            plant.step(dt)
+        return SimResult(np.array(ts), np.array(pos), np.array(vel), np.array(qs), modes,
+                         list(core.supervisor.transitions), self.setpoints, ticks, np.array(hover))
