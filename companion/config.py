@@ -137,6 +137,21 @@ class FieldConfig:
 
 
 @dataclass(frozen=True)
+class ZenohConfig:
+    enabled: bool = opt(True, "", "join the zenoh network (field updates, state, commands)")
+    mode: str = opt("peer", "", "zenoh session mode", choices=("peer", "client"))
+    connect: str = opt("", "", "comma-separated zenoh endpoints to connect to, e.g. tcp/10.0.0.1:7447")
+    listen: str = opt("", "", "comma-separated zenoh endpoints to listen on ('' = none)")
+    scouting: bool = opt(False, "", "multicast scouting (off: only the configured endpoints)")
+    user: str = opt("", "", "zenoh user name for authentication ('' = none)")
+    password_file: str = opt("", "", "file holding the zenoh password (mode 0600)")
+    tls_root_ca: str = opt("", "", "TLS root CA certificate file for tls/ endpoints")
+    state_hz: float = opt(20.0, "Hz", "flatfield/<id>/state publication rate", gt=0, le=200)
+    neighbour_radius: float = opt(0.0, "m", "repel neighbouring vehicles within this radius (0 = off)", ge=0)
+    neighbour_timeout: float = opt(1.0, "s", "forget a neighbour not heard from for this long", gt=0)
+
+
+@dataclass(frozen=True)
 class LogConfig:
     level: str = opt("info", "", "log level", choices=("debug", "info", "warning", "error"))
     dir: str = opt("/var/lib/flatfield", "", "flight logs and tlogs (one folder per flight)")
@@ -153,6 +168,7 @@ class Config:
     flight: FlightConfig = dataclasses.field(default_factory=FlightConfig)
     failsafe: FailsafeConfig = dataclasses.field(default_factory=FailsafeConfig)
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    zenoh: ZenohConfig = dataclasses.field(default_factory=ZenohConfig)
     log: LogConfig = dataclasses.field(default_factory=LogConfig)
 
     def replace(self, **sections) -> Config:
