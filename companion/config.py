@@ -71,7 +71,7 @@ class ControlConfig:
 class EstimatorConfig:
     sigma_position: float = opt(0.002, "m", "mocap position noise (1 sigma)", gt=0)
     sigma_attitude: float = opt(0.01, "rad", "mocap attitude noise (1 sigma)", gt=0)
-    accel_noise: float = opt(2.0, "m/s^2/sqrt(Hz)", "process noise: unmodelled acceleration", gt=0)
+    accel_noise: float = opt(0.5, "m/s^2/sqrt(Hz)", "process noise: unmodelled acceleration (thrust-model error, gusts); lower is smoother, slower to follow a model error", gt=0)
     rate_noise: float = opt(5.0, "rad/s^2/sqrt(Hz)", "process noise: body-rate change", gt=0)
     gate_chi2: float = opt(22.5, "1", "chi-square gate of a 6-D pose innovation (99.9%: 22.5)", gt=0)
     coast_after: float = opt(0.05, "s", "no pose for this long: coasting", gt=0)

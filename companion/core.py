@@ -16,7 +16,8 @@ import numpy as np
 from companion.config import Config
 from companion.control import Gains, SE3Controller, ThrustModel, VehicleModel
 from companion.estimator import Estimator, EstimatorParams
-from companion.guidance import FieldGuidance, hold_reference, trajectory_reference
+from companion.guidance import (FieldGuidance, blend_references, hold_reference,
+                                trajectory_reference)
 from companion.drag import DragEstimator
 from companion.hover import HoverThrustEstimator
 from companion.supervisor import FLYING, Action, Supervisor
@@ -82,6 +83,7 @@ class FlightCore:
         self.ground_z: float | None = None
         self.last_t: float | None = None
         self.last_setpoint: Setpoint | None = None
+        self._blend: tuple | None = None  # (guidance of the previous field, start time)
         self._phase: FlightMode | None = None
 
     def set_autopilot(self, flavour) -> None:
@@ -119,10 +121,16 @@ class FlightCore:
         return self.supervisor.request(t, name)
 
     def set_field(self, field_: Field, version: int) -> None:
+        """Take a new (validated, certified) field; called between ticks. While following,
+        the reference blends from the old field to the new over flight.blend_time."""
+        old = self.guidance if self.supervisor.mode is FlightMode.FOLLOW else None
         self.field = field_
         self.field_version = version
-        if self.supervisor.mode is FlightMode.FOLLOW:
-            self._start_follow(self.estimator.estimate(self.last_t or 0.0))
+        if old is not None:
+            t = self.last_t or 0.0
+            self._start_follow(self.estimator.estimate(t))
+            if self.cfg.flight.blend_time > 0:
+                self._blend = (old, t)
 
     # -- the tick ----------------------------------------------------------------------
     def tick(self, t: float) -> TickOutput:
@@ -215,6 +223,7 @@ class FlightCore:
         return tuple(float(x) for x in velocity_yaw(d, heading, self.yaw.min_speed))
 
     def _start_follow(self, est: Estimate) -> None:
+        self._blend = None
         heading = float(quat_to_euler(np.asarray(est.q))[2])
         c = self.cfg.control
         self.guidance = FieldGuidance(self.field, self.yaw, self.mass, self.inertia, G0,
@@ -235,7 +244,7 @@ class FlightCore:
             return dataclasses.replace(hold_reference(p, self.hold_yaw, m, J, G0),
                                        velocity=(0.0, 0.0, TOUCHDOWN_SPEED))
         if mode is FlightMode.FOLLOW and self.guidance is not None:
-            ref = self.guidance.reference(est, dt)
+            ref = self._follow_reference(t, est, dt)
             if ref is None:
                 self.supervisor.go(t, FlightMode.HOLD, "field undefined at the vehicle: hold",
                                    failsafe=True)
@@ -247,6 +256,18 @@ class FlightCore:
         if mode in FLYING:
             return hold_reference(est.position, self.hold_yaw, m, J, G0)
         return None
+
+    def _follow_reference(self, t: float, est: Estimate, dt: float) -> Reference | None:
+        ref = self.guidance.reference(est, dt)
+        if self._blend is None:
+            return ref
+        old, t0 = self._blend
+        T = self.cfg.flight.blend_time
+        ref_old = old.reference(est, dt) if t - t0 < T else None
+        if ref is None or ref_old is None:
+            self._blend = None  # blend over, or the old field undefined here: the new one
+            return ref
+        return blend_references(ref_old, ref, t - t0, T, self.mass, self.inertia, G0)
 
     def _idle(self, est: Estimate) -> Setpoint:
         """On the ground (or before control): level at the current heading, idle thrust.

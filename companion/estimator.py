@@ -51,7 +51,7 @@ class EstimatorParams:
     sigma_position: float = 0.002  # m
     sigma_attitude: float = 0.01  # rad
     sigma_rate: float = 0.02  # rad/s, autopilot-reported body rates
-    accel_noise: float = 2.0  # m/s^2/sqrt(Hz)
+    accel_noise: float = 0.5  # m/s^2/sqrt(Hz)
     rate_noise: float = 5.0  # rad/s^2/sqrt(Hz)
     gate_chi2: float = 22.5  # 6 dof, 99.9 %
     coast_after: float = 0.05  # s

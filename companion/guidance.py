@@ -23,7 +23,8 @@ from companion.values import Estimate, Reference
 from fields.field import Field
 from fields.flatness import YawMode, endogenous_point, velocity_yaw
 
-__all__ = ["FieldGuidance", "reference_from_flat", "hold_reference", "trajectory_reference"]
+__all__ = ["FieldGuidance", "reference_from_flat", "hold_reference", "trajectory_reference",
+           "blend_references"]
 
 _ZERO = (0.0, 0.0, 0.0)
 _DRIFT_STEP = 1e-3  # s: small against the field's time scales, large against rounding
@@ -46,6 +47,53 @@ def trajectory_reference(poly: Polynomial, t: float, mass: float, inertia, g: fl
     flow = tuple(d[1:5].ravel().tolist())
     return reference_from_flat(tuple(d[0].tolist()), flow, tuple(float(y) for y in s.yaw),
                                mass, inertia, g)
+
+
+def _smoothstep(s: float, T: float) -> tuple:
+    """w(s) = 35 s^4 - 84 s^5 + 70 s^6 - 20 s^7 on s = tau / T and its first four time
+    derivatives: 0 -> 1 with zero 1st to 3rd derivatives at both ends, so that the
+    blended jerk *and snap* are continuous at the start and the end of a hand-over (the
+    controller leads with the snap; the jump in a quintic's third derivative shows up
+    there as a tilt step)."""
+    s = min(max(s, 0.0), 1.0)
+    return (s ** 4 * (35 - 84 * s + 70 * s * s - 20 * s ** 3),
+            140 * s ** 3 * (1 - s) ** 3 / T,
+            420 * s * s * (1 - s) ** 2 * (1 - 2 * s) / T ** 2,
+            840 * s * (1 - s) * (5 * s * s - 5 * s + 1) / T ** 3,
+            -840 * (2 * s - 1) * (10 * s * s - 10 * s + 1) / T ** 4)
+
+
+_BINOMIAL = ((1,), (1, 1), (1, 2, 1), (1, 3, 3, 1), (1, 4, 6, 4, 1))
+
+
+def blend_references(old: Reference, new: Reference, tau: float, T: float,
+                     mass: float, inertia, g: float) -> Reference:
+    """Hand-over from ``old`` to ``new`` ``tau`` s into a blend of ``T`` s.
+
+    The flat outputs are blended as y = a + w(t) (b - a) with a smooth step w, and every
+    derivative up to snap carries the product-rule terms (d^k y = d^k a + sum_i C(k,i)
+    w^(i) d^(k-i)(b - a)), so the blended reference is itself a smooth flat trajectory;
+    attitude, body rates and thrust then come from the endogenous transform of it. A
+    switch is therefore bumpless up to the snap, instead of stepping the attitude."""
+    w = _smoothstep(tau / T if T > 0 else 1.0, T if T > 0 else 1.0)
+    A = np.array([old.position, old.velocity, old.acceleration, old.jerk, old.snap])
+    B = np.array([new.position, new.velocity, new.acceleration, new.jerk, new.snap])
+    D = B - A
+    Y = np.array([A[k] + sum(_BINOMIAL[k][i] * w[i] * D[k - i] for i in range(k + 1))
+                  for k in range(5)])
+    dpsi = math.remainder(new.yaw - old.yaw, 2 * math.pi)
+    yd = (0.0, new.yaw_rate - old.yaw_rate, new.yaw_accel - old.yaw_accel)
+    yd = (dpsi,) + yd[1:]
+    ya = (old.yaw, old.yaw_rate, old.yaw_accel)
+    yaw = tuple(ya[k] + sum(_BINOMIAL[k][i] * w[i] * yd[k - i] for i in range(k + 1))
+                for k in range(3))
+    ref = reference_from_flat(tuple(Y[0].tolist()), tuple(Y[1:].ravel().tolist()), yaw,
+                              mass, inertia, g)
+    if old.drift is not None and new.drift is not None:
+        drift = tuple(tuple((np.asarray(a) + w[0] * (np.asarray(b) - np.asarray(a))).tolist())
+                      for a, b in zip(old.drift, new.drift))
+        ref = dataclasses.replace(ref, drift=drift)
+    return ref
 
 
 class FieldGuidance:

@@ -170,3 +170,43 @@ def test_pilot_takeover_is_not_fought():
     assert r.modes[-1] is FlightMode.YIELDED
     assert "left offboard" in [t for t in r.transitions if t.new is FlightMode.YIELDED][0].reason
     assert sim.plant.telemetry().status.mode_name != "OFFBOARD"  # it stayed with the pilot
+
+
+def _switch_steps(blend_time: float, new_spec: dict, at: float = 14.0):
+    """Fly the limit cycle, switch to new_spec at `at` s; the largest tick-to-tick step
+    of the setpoint thrust and of the commanded thrust direction (deg) around it."""
+    from fields.rotation import quat_to_matrix
+
+    cfg = config_from_dict({"flight": {"blend_time": blend_time}})
+    sim = LockstepSim(cfg, LC, start=(0.5, 0.0, 0.0), keep_ticks=True)
+    switched = {}
+
+    def switch(s, t):
+        if not switched and t >= at and s.core.supervisor.mode is FlightMode.FOLLOW:
+            switched["t"] = t
+            s.core.set_field(fields.from_spec(new_spec), 2)
+
+    r = sim.run(at + 6.0, on_tick=switch)
+    t0 = switched["t"]
+    tk = [x for x in r.ticks if x.setpoint is not None and t0 - 0.05 <= x.t <= t0 + blend_time + 0.5]
+    assert all(x.mode is FlightMode.FOLLOW for x in tk)
+    thrust = np.array([x.setpoint.thrust for x in tk])
+    b3 = np.array([quat_to_matrix(x.setpoint.q)[:, 2] for x in tk])
+    tilt_step = np.degrees(np.arccos(np.clip(np.sum(b3[1:] * b3[:-1], axis=1), -1, 1)))
+    return float(np.abs(np.diff(thrust)).max()), float(tilt_step.max()), r
+
+
+def test_field_switch_is_bumpless_against_an_instant_switch():
+    # A wider, slower cycle around another centre: a change a ground station would make.
+    spec = {"type": "sum", "terms": [
+        {"type": "limit_cycle", "center": [1.2, 1.2, -0.5], "radius": 1.4, "speed": 1.0},
+        {"type": "altitude_hold", "z": -0.8, "gain": 1.5}]}
+    du_i, dtilt_i, _ = _switch_steps(0.0, spec)
+    du_b, dtilt_b, r = _switch_steps(1.0, spec)
+    print(f"field switch: instant thrust step {du_i:.4f}, tilt step {dtilt_i:.2f} deg; "
+          f"1 s blend {du_b:.4f}, {dtilt_b:.2f} deg")
+    assert dtilt_b < 0.5 * dtilt_i and du_b <= du_i
+    # And the vehicle ends up on the new cycle.
+    late = r.t > r.t[-1] - 1.0
+    rad = np.hypot(r.position[late, 0] - 1.2, r.position[late, 1] - 1.2)
+    assert np.all(np.abs(rad - 1.4) < 0.2)
