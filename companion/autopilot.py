@@ -72,6 +72,16 @@ class Flavour:
         # PX4 packs the main mode in bits 16-23 of HEARTBEAT.custom_mode.
         return (custom_mode >> 16) & 0xFF if self.name == "px4" else custom_mode
 
+    def action_command(self, action: str) -> tuple[int, tuple]:
+        """COMMAND_LONG (command, 7 params) for a supervisor Action."""
+        if action == "start_offboard":
+            return self.set_offboard()
+        if action in ("arm", "disarm"):
+            return MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if action == "arm" else 0.0,) + (0.0,) * 6
+        if action == "autopilot_land":
+            return MAV_CMD_NAV_LAND, (0.0,) * 7
+        raise ValueError(f"unknown action {action!r}")
+
     def set_offboard(self) -> tuple[int, tuple]:
         """COMMAND_LONG (command, 7 params) that switches to offboard / guided."""
         return MAV_CMD_DO_SET_MODE, (float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), self.offboard_param2,
@@ -80,11 +90,25 @@ class Flavour:
 
 PX4 = Flavour("px4", (6,), 6.0,
               {SetpointForm.ATTITUDE: 3, SetpointForm.RATES: 128},
-              {"COM_OF_LOSS_T": (1.0, "offboard-loss timeout, s (our loop streams far faster)")},
+              {"COM_OF_LOSS_T": (1.0, "offboard-loss timeout, s (our loop streams far faster)"),
+               # mavlink_receiver.cpp handles SET_ATTITUDE_TARGET only while MAV_FWDEXTSP = 1.
+               "MAV_FWDEXTSP": (1, "PX4 ignores SET_ATTITUDE_TARGET from the companion otherwise"),
+               # EKF2 fuses external vision only on the EKF2_EV_CTRL bits set (default 0: none):
+               # 0 horizontal position, 1 vertical position, 3 yaw (params_external_vision.yaml).
+               "EKF2_EV_CTRL": (11, "EKF2 must fuse the mocap position and yaw")},
               leads={SetpointForm.ATTITUDE: 0.18})
 ARDUPILOT = Flavour("ardupilot", (4, 20), 20.0,
                     {SetpointForm.ATTITUDE: 0, SetpointForm.RATES: 128},
-                    {"GUID_OPTIONS": (8, "bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate")},
+                    {"GUID_OPTIONS": (8, "bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate"),
+                     # mode_guided.cpp: an attitude target is flown for GUID_TIMEOUT s (default
+                     # 3) after the last one. (low, high): a range.
+                     "GUID_TIMEOUT": ((0.5, 1.0), "how long (s) the vehicle flies our last "
+                                      "setpoint if we stop: short, yet above a scheduling hiccup"),
+                     # AP_VisualOdom takes ODOMETRY / VISION_POSITION_ESTIMATE only with a
+                     # backend (1 MAVLink, 2 T265, 3 VOXL); 0 drops them.
+                     "VISO_TYPE": ((1, 3), "ArduPilot must accept the mocap poses we forward"),
+                     # EKF3 source set 1: 6 = ExternalNav for horizontal position.
+                     "EK3_SRC1_POSXY": (6, "EKF3 must take horizontal position from the mocap")},
                     angle_boost=True)
 
 
