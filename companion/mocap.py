@@ -35,7 +35,8 @@ from .values import MocapPose
 
 __all__ = [
     "NatNetError", "RigidBody", "MocapFrame", "ServerInfo", "RigidBodyDescription",
-    "parse_frame", "parse_server_info", "parse_modeldef", "to_ned", "axes_matrix",
+    "parse_frame", "parse_server_info", "parse_modeldef", "connect_packet", "to_ned",
+    "axes_matrix",
     "NatNetCounters", "NatNetReceiver",
     "NAT_CONNECT", "NAT_SERVERINFO", "NAT_REQUEST_MODELDEF", "NAT_MODELDEF",
     "NAT_FRAMEOFDATA", "NAT_KEEPALIVE",
