@@ -160,8 +160,11 @@ def router_acl(ground_users: Iterable[str], vehicles: Mapping[str, str]) -> dict
                   [own["field"], own["command"]]),
             _rule(f"{vid}-alive", ["liveliness_token"], "ingress", [own["alive"]]),
             _rule(f"{vid}-queried", ["query"], "egress", [own["field"], own["command"]]),
+            # Subscriptions reach the vehicle as declared (e.g. flatfield/*/state), and a
+            # publisher sends only where it knows of a subscriber: a rule naming only
+            # the vehicle's own key would silence it.
             _rule(f"{vid}-watched", ["declare_subscriber"], "egress",
-                  [own["state"], own["events"]]),
+                  [fleet["state"], fleet["events"]]),
         ]
         rules += mine
         subjects.append({"id": f"vehicle-{vid}", "usernames": [user]})

@@ -1,7 +1,10 @@
-"""`flatfield field check|plot|example`: inspect a field spec before flying it.
+"""`flatfield field check|plot|example|push|show`: inspect a field spec, send it to a vehicle.
 
 SPEC is a JSON file, or the name of a bundled example (``flatfield field example``
 lists them), so a new user can try the paper's fields with no files at hand.
+``push`` sends SPEC to a vehicle over zenoh, which certifies it and answers: exit 0
+accepted, 3 rejected (the reason is printed), 1 no answer. ``show`` prints the field a
+vehicle flies.
 """
 from __future__ import annotations
 
@@ -34,6 +37,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     plot.add_argument("-n", type=int, default=21, help="arrows per axis")
     ex = sub.add_parser("example", help="list bundled examples, or print one as JSON")
     ex.add_argument("name", nargs="?", choices=sorted(EXAMPLES))
+    from companion.cli.fleet import add_connection_arguments
+
+    push = sub.add_parser("push", help="send a spec to a vehicle, which certifies it and answers")
+    push.add_argument("vehicle", help="vehicle id")
+    push.add_argument("spec", help="JSON file or bundled example name")
+    push.add_argument("--yaw", choices=("fixed", "velocity"), help="yaw mode (default: the vehicle's)")
+    push.add_argument("--region", nargs=6, type=float, metavar=("XLO", "YLO", "ZLO", "XHI", "YHI", "ZHI"),
+                      help="certification region, NED m (default: the vehicle's geofence less margin)")
+    push.add_argument("--timeout", type=float, default=10.0, help="wait for the answer, s")
+    add_connection_arguments(push)
+    show = sub.add_parser("show", help="print the field a vehicle flies, and its version")
+    show.add_argument("vehicle", help="vehicle id")
+    show.add_argument("--timeout", type=float, default=5.0, help="wait for the answer, s")
+    add_connection_arguments(show)
 
 
 def load_spec(arg: str) -> dict:
@@ -65,7 +82,42 @@ def _centre(spec: dict) -> tuple[float, float, float]:
     return (0.0, 0.0, 0.0)
 
 
+def _remote(args: argparse.Namespace) -> int:
+    """push / show: talk to the vehicle over zenoh."""
+    from companion.cli.fleet import EXIT_SETUP, EXIT_UNREACHABLE, open_ground
+    from companion.ground import Unreachable
+
+    spec = None
+    if args.action == "push":
+        try:
+            spec = load_spec(args.spec)  # sent as is: the vehicle is the one that judges it
+        except SpecError as exc:
+            print(f"field push: {exc}", file=sys.stderr)
+            return EXIT_SETUP
+    ground, code = open_ground(args)
+    if ground is None:
+        return code
+    with ground:
+        try:
+            if args.action == "show":
+                active = ground.show_field(args.vehicle, timeout=args.timeout)
+                print(f"{args.vehicle}: field v{active.version}"
+                      + (f", yaw {active.yaw}" if active.yaw else ""))
+                print(json.dumps(active.spec, indent=2))
+                return 0
+            region = (tuple(args.region[:3]), tuple(args.region[3:])) if args.region else None
+            decision = ground.push_field(args.vehicle, spec, yaw=args.yaw, region=region,
+                                         timeout=args.timeout)
+        except Unreachable as exc:
+            print(f"{args.vehicle}: {exc}", file=sys.stderr)
+            return EXIT_UNREACHABLE
+    print(f"{args.vehicle}: {decision.summary()}")
+    return 0 if decision.accepted else 3
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.action in ("push", "show"):
+        return _remote(args)
     if args.action == "example":
         if args.name is None:
             print("\n".join(sorted(EXAMPLES)))
