@@ -74,7 +74,7 @@ class EstimatorConfig:
     accel_noise: float = opt(0.5, "m/s^2/sqrt(Hz)", "process noise: unmodelled acceleration (thrust-model error, gusts); lower is smoother, slower to follow a model error", gt=0)
     rate_noise: float = opt(5.0, "rad/s^2/sqrt(Hz)", "process noise: body-rate change", gt=0)
     gate_chi2: float = opt(22.5, "1", "chi-square gate of a 6-D pose innovation (99.9%: 22.5)", gt=0)
-    coast_after: float = opt(0.05, "s", "no pose for this long: coasting", gt=0)
+    coast_after: float = opt(0.15, "s", "no pose for this long: coasting (hold); 18 frames at 120 Hz, so a loaded computer's scheduling hiccup is not a failsafe", gt=0)
     lost_after: float = opt(0.5, "s", "no pose for this long: lost", gt=0)
     lost_sigma: float = opt(0.25, "m", "position sigma beyond which the estimate is lost", gt=0)
 
@@ -133,7 +133,11 @@ class FailsafeConfig:
 @dataclass(frozen=True)
 class FieldConfig:
     spec: str = opt("limit_cycle", "", "initial field: JSON file or bundled example name")
-    region_margin: float = opt(0.3, "m", "certification region: geofence shrunk by this margin", ge=0)
+    # Where a field must be feasible (fields.certify) before it is flown or accepted.
+    # Not the whole geofence by default: the paper's limit cycle speeds up without bound
+    # away from its circle, so it is certifiable only around the arena it is flown in.
+    region_min: tuple = opt((-0.2, 0.4, -1.0), "m", "certification box, NED lower corner (the paper's arena)")
+    region_max: tuple = opt((2.0, 2.6, -0.2), "m", "certification box, NED upper corner")
 
 
 @dataclass(frozen=True)
@@ -246,6 +250,8 @@ def _cross_checks(cfg: Config) -> None:
         raise ConfigError("estimator.lost_after: must exceed estimator.coast_after")
     if any(lo >= hi for lo, hi in zip(f.geofence_min, f.geofence_max)):
         raise ConfigError("failsafe.geofence_min: must be below geofence_max on every axis")
+    if any(lo >= hi for lo, hi in zip(cfg.field.region_min, cfg.field.region_max)):
+        raise ConfigError("field.region_min: must be below field.region_max on every axis")
     if any(x <= 0 for x in v.inertia) or any(x <= 0 for x in v.max_rate):
         raise ConfigError("vehicle.inertia / vehicle.max_rate: must be > 0")
 

@@ -54,7 +54,7 @@ class EstimatorParams:
     accel_noise: float = 0.5  # m/s^2/sqrt(Hz)
     rate_noise: float = 5.0  # rad/s^2/sqrt(Hz)
     gate_chi2: float = 22.5  # 6 dof, 99.9 %
-    coast_after: float = 0.05  # s
+    coast_after: float = 0.15  # s
     lost_after: float = 0.5  # s
     lost_sigma: float = 0.25  # m
     max_quat_norm_error: float = 0.1  # |q| outside 1 +/- this: not a rotation

@@ -14,10 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.autopilot import MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_NAV_LAND, flavour
+from companion.autopilot import flavour
 from companion.config import Config
 from companion.core import FlightCore
-from companion.supervisor import Action
 from companion.values import FlightMode, MocapPose, VehicleTelemetry
 from fields.field import Field
 from fields.rotation import axis_angle_to_quat, quat_multiply
@@ -86,18 +85,8 @@ class LockstepSim:
                                 heartbeat_age=0.0)
 
     def _act(self, action: str) -> None:
-        sysid = self.plant.sysid
-        if action == Action.START_OFFBOARD:
-            cmd, params = self.flavour.set_offboard()
-        elif action == Action.ARM:
-            cmd, params = MAV_CMD_COMPONENT_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0)
-        elif action == Action.DISARM:
-            cmd, params = MAV_CMD_COMPONENT_ARM_DISARM, (0.0, 0, 0, 0, 0, 0, 0)
-        elif action == Action.AUTOPILOT_LAND:
-            cmd, params = MAV_CMD_NAV_LAND, (0.0,) * 7
-        else:
-            raise AssertionError(action)
-        self.plant.command(Command(cmd, tuple(float(x) for x in params), target_system=sysid))
+        cmd, params = self.flavour.action_command(action)
+        self.plant.command(Command(cmd, tuple(float(x) for x in params), target_system=self.plant.sysid))
 
     def run(self, duration: float, truth_hz: float = 100.0, on_tick=None) -> SimResult:
         """Fly for ``duration`` s; ``on_tick(sim, t)`` may inject commands or fields."""

@@ -106,24 +106,39 @@ def plan(t0: float, start: np.ndarray, end, yaw_start: tuple, yaw_end, limits: L
         ye = yaw_end(T) if callable(yaw_end) else yaw_end
         if np.all(np.isfinite(e)):
             poly = Polynomial(t0, T, _solve(start, e, T), _yaw_poly(yaw_start, ye, T))
-            if _within(poly, limits, margin):
+            if _within(poly, limits, margin, _end_demands(e, limits)):
                 return poly
         T *= 1.15
     return None
 
 
-def _within(poly: Polynomial, limits: Limits, margin: float) -> bool:
+def _end_demands(end: np.ndarray, limits: Limits) -> dict:
+    """What the end state itself demands (a field's state at the hand-over point)."""
+    dem = demands(np.asarray(end, dtype=float)[1:5, None, :], limits, YawMode())
+    return {k: float(v[0]) for k, v in dem.items()}
+
+
+def _within(poly: Polynomial, limits: Limits, margin: float, end: dict | None = None) -> bool:
+    """Demands within ``margin`` of the limits -- or, where the end state (a certified
+    field's) already asks more, within what it asks (never beyond the limits): a fast
+    field must still be enterable, and the polynomial need not be gentler than it."""
     d = poly.samples(60)[1:5]  # v, a, jerk, snap at 60 instants
     yaw = np.stack([_eval(poly.yaw_c[None], tau, poly.T, 3)[:, 0] for tau in np.linspace(0, 1, 60)], 1)
     dem = demands(d, limits, YawMode())
+    end = end or {}
+
+    def bound(key: str, limit: float, base: float = 0.0) -> float:
+        return min(limit, max(base + margin * (limit - base), end.get(key, 0.0) * 1.02))
+
     # demands() takes a fixed yaw; a turning yaw adds its rate to |omega| at most.
     rate = dem["body_rate"] + np.abs(yaw[1])
-    return bool(np.all(dem["speed"] <= margin * limits.max_speed)
-                and np.all(dem["tilt"] <= margin * limits.max_tilt)
-                and np.all(dem["thrust_to_weight"] <= 1 + margin * (limits.max_thrust_to_weight - 1))
-                and np.all(dem["thrust_to_weight_min"] >= 1 - margin * (1 - limits.min_thrust_to_weight))
-                and np.all(rate <= margin * limits.max_body_rate)
-                and np.all(dem["body_accel"] <= margin * limits.max_body_accel))
+    lo_tw = 1 - margin * (1 - limits.min_thrust_to_weight)
+    return bool(np.all(dem["speed"] <= bound("speed", limits.max_speed))
+                and np.all(dem["tilt"] <= bound("tilt", limits.max_tilt))
+                and np.all(dem["thrust_to_weight"] <= bound("thrust_to_weight", limits.max_thrust_to_weight, 1.0))
+                and np.all(dem["thrust_to_weight_min"] >= min(lo_tw, end.get("thrust_to_weight_min", 1.0) * 0.98))
+                and np.all(rate <= bound("body_rate", limits.max_body_rate))
+                and np.all(dem["body_accel"] <= bound("body_accel", limits.max_body_accel)))
 
 
 def rest_to_rest(t0: float, p0, p1, yaw0: float, yaw1: float, limits: Limits,

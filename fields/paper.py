@@ -25,6 +25,27 @@ def log_spiral(b: float = 0.2, rate: float = 1.0) -> dict:
         ALTITUDE_HOLD]}
 
 
+# Obstacle avoidance (Figs. 7-8). The paper gives the obstacle positions only; start,
+# destination and Gaussian widths here are chosen so that its two outcomes hold: the
+# path from START to DESTINATION runs at x = 0.8, so the obstacle at x = 0.6 is passed
+# on the left and the one at x = 1.0 on the right (travel towards -y, seen from above
+# with x to the right and y up, as the paper's plots).
+OBSTACLE_START = (0.8, 2.0, -0.5)
+DESTINATION = (0.8, 0.3, -0.5)
+OBSTACLES = ((0.6, 1.2, -0.5), (1.0, 1.2, -0.5))
+R_OB = 0.2  # m: the repeller's keep-out radius (r_ob)
+
+
+def obstacle(at=OBSTACLES[0]) -> dict:
+    """Destination attractor plus an obstacle repeller (vertical cylinders), at altitude."""
+    return {"type": "sum", "terms": [
+        {"type": "attractor", "at": list(DESTINATION), "amplitude": 1.2, "sigma": 0.8,
+         "planar": True},
+        {"type": "repeller", "at": list(at), "amplitude": 0.6, "sigma": 0.3,
+         "min_distance": R_OB, "planar": True},
+        ALTITUDE_HOLD]}
+
+
 def unit_limit_cycle() -> dict:
     """Eq. (12) exactly (centre 0, radius 1, speed 1), for Fig. 3."""
     return {"type": "limit_cycle", "center": [0.0, 0.0], "radius": 1.0, "speed": 1.0}
@@ -34,4 +55,5 @@ EXAMPLES = {
     "limit_cycle": limit_cycle,
     "log_spiral": log_spiral,
     "unit_limit_cycle": unit_limit_cycle,
+    "obstacle": obstacle,
 }

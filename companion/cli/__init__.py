@@ -16,6 +16,13 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "field": ("companion.cli.field", "check, plot and inspect vector-field specs"),
     "bench": ("companion.cli.bench", "benchmarks that print figures (fields, plant, ...)"),
     "plant": ("sitl_plant.cli", "run the bundled emulated vehicle(s) and mocap"),
+    "log": ("companion.cli.log", "summarize or plot a recorded flight"),
+    "command": ("companion.cli.command", "send arm, takeoff, follow, hold or land to a vehicle"),
+    "fleet": ("companion.cli.fleet", "watch every vehicle (table) or plot their tracks"),
+    "router": ("companion.cli.router", "run a zenoh router for a fleet (zenoh's own router)"),
+    "demo": ("companion.cli.demo", "a demo flight on the bundled plant, with plots and a summary"),
+    "companion": ("companion.cli.companion", "run the flight service for one vehicle"),
+    "reproduce": ("companion.cli.reproduce", "the paper's simulations in lockstep: figures and a table"),
 }
 
 

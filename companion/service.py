@@ -1,0 +1,408 @@
+"""The flight service: the asyncio shell that owns time and I/O around FlightCore.
+
+One instance flies one vehicle. It opens the flight log, the MAVLink link (identifies
+the autopilot from its HEARTBEAT, runs the preflight parameter check, asks for the
+telemetry streams it needs), the mocap receiver and, when configured, the zenoh bridge;
+then runs the control loop at ``control.rate_hz`` on absolute deadlines:
+
+    telemetry -> core.tick(t) -> actions (COMMAND_LONG, retried, off the loop)
+                              -> SET_ATTITUDE_TARGET (autopilot-specific encoding)
+                              -> flight log, events, systemd status / watchdog
+
+Mocap poses reach the core as they arrive and are forwarded to the autopilot as
+external vision at ``mocap.forward_hz``. Field updates and operator commands are taken
+between ticks. SIGTERM (``stop`` set) lands or holds per ``flight.on_stop`` and then
+closes everything with the logs flushed. Nothing here blocks the loop: certification
+runs in a worker thread, commands in tasks.
+"""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import json
+import logging
+import math
+import time
+from collections import deque
+from pathlib import Path
+
+from companion.autopilot import Flavour, flavour
+from companion.config import Config
+from companion.core import FlightCore, limits_of
+from companion.supervisor import FLYING
+from companion.values import MocapPose, Transition
+from fields.certification import Box, certify
+from fields.field import Field
+from fields.flatness import YawMode
+from fields.paper import EXAMPLES
+from fields.spec import SpecError
+
+__all__ = ["CompanionService", "ServiceError", "LoopStats", "load_field", "certify_region"]
+
+log = logging.getLogger("flatfield.companion")
+
+EX_CONFIG = 78  # sysexits: a configuration (or vehicle set-up) the service cannot fly with
+REISSUE = 1.0  # s: an autopilot action still wanted is asked again after this
+STOP_TIMEOUT = 60.0  # s: most an orderly landing may take after SIGTERM
+HEARTBEAT_WAIT = 30.0  # s: for the autopilot's first HEARTBEAT at start
+
+# Telemetry the core needs, and the rates it asks for (Hz) with SET_MESSAGE_INTERVAL.
+STREAMS = {30: 100.0,   # ATTITUDE: body rates for the estimator
+           31: 50.0,    # ATTITUDE_QUATERNION
+           105: 100.0,  # HIGHRES_IMU: specific force for hover-thrust and drag estimates
+           245: 5.0,    # EXTENDED_SYS_STATE: landed state
+           32: 20.0}    # LOCAL_POSITION_NED: shown in state, not used for control
+
+
+class ServiceError(RuntimeError):
+    """The service cannot start or fly: the message says why (exit code EX_CONFIG)."""
+
+
+def load_field(spec: str) -> Field:
+    """A bundled example by name (``limit_cycle``, ...) or a JSON spec file."""
+    import fields
+
+    if spec in EXAMPLES:
+        return fields.from_spec(EXAMPLES[spec]())
+    try:
+        data = json.loads(Path(spec).read_text())
+    except OSError as exc:
+        raise ServiceError(f"field.spec: cannot read {spec}: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise ServiceError(f"field.spec: {spec} is not JSON: {exc}") from None
+    try:
+        return fields.from_spec(data)
+    except SpecError as exc:
+        raise ServiceError(f"field.spec: {spec}: {exc}") from None
+
+
+def certify_region(cfg: Config) -> Box:
+    """Where a field must be feasible: the configured certification box."""
+    return Box(tuple(cfg.field.region_min), tuple(cfg.field.region_max), step=0.1)
+
+
+@dataclasses.dataclass
+class LoopStats:
+    """Control-loop timing, for `flatfield bench loop` and the summary (seconds)."""
+
+    ticks: int = 0
+    overruns: int = 0  # ticks started more than one period late
+    setpoints: int = 0
+    periods: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
+    compute: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
+    pose_to_setpoint: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
+
+
+class CompanionService:
+    """One vehicle's service. ``await run(stop)`` returns the exit code."""
+
+    def __init__(self, cfg: Config, *, field_: Field | None = None, notifier=None,
+                 clock=time.monotonic) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.field = field_
+        self.notifier = notifier
+        self.core: FlightCore | None = None
+        self.link = None
+        self.mocap = None
+        self.bridge = None
+        self.flightlog = None
+        self.flavour: Flavour | None = None
+        self.stats = LoopStats()
+        self.field_version = 1
+        self.field_rejections = 0
+        self._pending_fields: deque = deque()
+        self._tasks: set[asyncio.Task] = set()
+        self._last_pose: MocapPose | None = None
+        self._forwarded_seq: int | None = None
+        self._boot = clock()
+        self._next_state = 0.0
+        self._inflight: set[str] = set()
+        self._issued: dict[str, float] = {}
+
+    # -- start-up ---------------------------------------------------------------------
+    async def _open(self) -> None:
+        from companion.flightlog import FlightLog
+        from companion.link import MavlinkLink
+        from companion.preflight import preflight
+
+        cfg = self.cfg
+        if self.field is None:
+            self.field = load_field(cfg.field.spec)
+        cert = await asyncio.to_thread(certify, self.field, certify_region(cfg), limits_of(cfg))
+        if not cert.feasible:
+            raise ServiceError(f"field.spec {cfg.field.spec!r} is not flyable in the geofence: "
+                               f"{cert.reason}")
+        self.flightlog = FlightLog(Path(cfg.log.dir), cfg.vehicle.id, cfg.log.keep_flights)
+        log.info("flight log in %s", self.flightlog.path)
+        self.core = FlightCore(cfg, self.field)
+        self.link = MavlinkLink(cfg.link, clock=self.clock, tlog=self.flightlog.tlog)
+        self.link.on_imu = self._on_imu
+        self.link.on_status_text = self._on_status_text
+        await self.link.open()
+        self._status("waiting for the autopilot")
+        try:
+            autopilot = await self.link.wait_heartbeat(HEARTBEAT_WAIT)
+        except asyncio.TimeoutError:
+            raise ServiceError(f"link.url {cfg.link.url}: no HEARTBEAT from system "
+                               f"{cfg.link.system_id} within {HEARTBEAT_WAIT:.0f} s") from None
+        name = cfg.link.autopilot if cfg.link.autopilot != "auto" else autopilot
+        try:
+            self.flavour = flavour(name)
+        except ValueError as exc:
+            raise ServiceError(f"link.autopilot: {exc}") from None
+        self.core.set_autopilot(self.flavour)
+        log.info("autopilot: %s (system %d)", self.flavour.name, cfg.link.system_id)
+        problems = await preflight(self.link, self.flavour, cfg.link.set_params)
+        if problems:
+            raise ServiceError("preflight: " + "; ".join(problems))
+        for msg_id, hz in STREAMS.items():
+            self._spawn(self.link.set_message_interval(msg_id, hz))
+        await self._open_mocap()
+        if cfg.zenoh.enabled:
+            await self._open_bridge()
+        self.flightlog.event(self.clock(), "start", "service started",
+                             autopilot=self.flavour.name, field_version=self.field_version)
+
+    async def _open_mocap(self) -> None:
+        if self.cfg.mocap.source == "natnet":
+            from companion.mocap import NatNetReceiver
+
+            self.mocap = NatNetReceiver(self.cfg.mocap, self._on_pose, clock=self.clock)
+            await self.mocap.start()
+        # mocap.source = "zenoh": poses arrive through the bridge (see _open_bridge).
+
+    async def _open_bridge(self) -> None:
+        import functools
+
+        from companion.bridge import ActiveField, VehicleBridge, validate_field_update
+
+        cfg = self.cfg
+        loop = asyncio.get_running_loop()
+        check = functools.partial(validate_field_update, limits=limits_of(cfg),
+                                  default_region=certify_region(cfg), default_yaw=cfg.flight.yaw)
+
+        def validate(payload: bytes):  # bridge worker thread
+            decision = check(payload)
+            if not decision.accepted:
+                loop.call_soon_threadsafe(self._rejected, decision.reason)
+            return decision
+
+        def on_field(update) -> None:  # bridge worker thread: hand over to the loop
+            loop.call_soon_threadsafe(self._pending_fields.append, update)
+
+        def on_command(name: str) -> tuple[bool, str]:  # bridge worker thread
+            return asyncio.run_coroutine_threadsafe(self._command_async(name), loop).result(5.0)
+
+        spec = self._initial_spec()
+        self.bridge = VehicleBridge(cfg.zenoh, cfg.vehicle.id, validate=validate,
+                                    on_command=on_command, on_field=on_field,
+                                    active=ActiveField(1, spec, cfg.flight.yaw))
+        await asyncio.to_thread(self.bridge.start)
+        log.info("zenoh: flatfield/%s/* (mode %s)", cfg.vehicle.id, cfg.zenoh.mode)
+
+    def _rejected(self, reason: str) -> None:
+        self.field_rejections += 1
+        log.warning("field update rejected: %s", reason)
+        self.flightlog.event(self.clock(), "field_rejected", reason)
+
+    def _initial_spec(self) -> dict | None:
+        try:
+            return self.field.to_spec()
+        except Exception:  # noqa: BLE001 - only for show; the field itself is valid
+            return None
+
+    async def _command_async(self, name: str) -> tuple[bool, str]:
+        return self.command(name)
+
+    # -- inputs (called on the loop) ----------------------------------------------------
+    def _on_pose(self, pose: MocapPose) -> None:
+        verdict = self.core.on_pose(pose)
+        if verdict == "fused":
+            self._last_pose = pose
+
+    def _on_imu(self, t: float, accel_body) -> None:
+        self.core.on_imu(t, accel_body)
+
+    def _on_status_text(self, severity: int, text: str) -> None:
+        log.info("autopilot: %s", text)
+        self.flightlog.event(self.clock(), "autopilot", text, severity=severity)
+
+    def command(self, name: str) -> tuple[bool, str]:
+        ok, why = self.core.command(self.clock(), name)
+        self.flightlog.event(self.clock(), "command", f"{name}: {why}", accepted=ok)
+        return ok, why
+
+    # -- the loop ------------------------------------------------------------------------
+    async def run(self, stop: asyncio.Event) -> int:
+        try:
+            await self._open()
+        except ServiceError as exc:
+            log.error("%s", exc)
+            await self._close()
+            return EX_CONFIG
+        if self.notifier is not None:
+            self.notifier.ready()
+        try:
+            await self._loop(stop)
+            if self.core.supervisor.mode in FLYING:
+                await self._orderly_stop()
+        finally:
+            await self._close()
+        return 0
+
+    async def _loop(self, stop: asyncio.Event, until=None) -> None:
+        period = 1.0 / self.cfg.control.rate_hz
+        fwd_period = 1.0 / self.cfg.mocap.forward_hz
+        next_tick = self.clock()
+        next_fwd = next_tick
+        last_start = None
+        while not stop.is_set() and (until is None or not until()):
+            now = self.clock()
+            if now < next_tick:
+                await asyncio.sleep(next_tick - now)
+                continue
+            start = self.clock()
+            if last_start is not None:
+                self.stats.periods.append(start - last_start)
+            last_start = start
+            if start - next_tick > period:
+                self.stats.overruns += 1
+                next_tick = start  # late: do not burst to catch up
+            next_tick += period
+            self._tick(start)
+            if start >= next_fwd:
+                self._forward_pose()
+                next_fwd = max(next_fwd + fwd_period, start)
+            self.stats.compute.append(self.clock() - start)
+            # Let the link, mocap and bridge callbacks run between ticks.
+            await asyncio.sleep(0)
+
+    def _tick(self, t: float) -> None:
+        core = self.core
+        while self._pending_fields:
+            up = self._pending_fields.popleft()  # a bridge FieldUpdate, certified
+            if up.yaw is not None:
+                core.yaw = YawMode(up.yaw, self.cfg.flight.yaw_fixed)
+            core.set_field(up.field, up.version)
+            self.field_version = up.version
+            self.flightlog.event(t, "field", f"field v{up.version} active", version=up.version,
+                                 spec=up.spec, certified=up.certified.to_dict())
+            log.info("field v%d active (%s)", up.version, up.certified.summary())
+        core.on_telemetry(self.link.telemetry)
+        out = core.tick(t)
+        for action in out.actions:
+            # The supervisor asks for an action on every tick until it sees the result;
+            # one COMMAND_LONG exchange (with its retries) at a time, re-asked at most
+            # once a second after it ended.
+            if action in self._inflight or t - self._issued.get(action, -math.inf) < REISSUE:
+                continue
+            self._inflight.add(action)
+            self._issued[action] = t
+            cmd, params = self.flavour.action_command(action)
+            self._spawn(self._command(action, cmd, params))
+        sp = out.setpoint
+        if sp is not None:
+            mask, q, rates, thrust = self.flavour.wire(sp, out.log.estimate.q)
+            self.link.send_attitude_target(mask, q, rates, thrust, self._boot_ms(t))
+            self.stats.setpoints += 1
+            if self._last_pose is not None:
+                self.stats.pose_to_setpoint.append(self.clock() - self._last_pose.t_arrival)
+        self.stats.ticks += 1
+        self.flightlog.tick(out.log)
+        if self.bridge is not None and t >= self._next_state:
+            self._next_state = max(self._next_state + 1.0 / self.cfg.zenoh.state_hz, t)
+            self.bridge.publish_state(self._state(out.log))
+        for tr in out.transitions:
+            self._transition(tr)
+        if self.notifier is not None:
+            self.notifier.watchdog()
+
+    def _forward_pose(self) -> None:
+        pose = self._last_pose
+        kind = self.cfg.mocap.forward
+        if pose is None or kind == "none" or pose.seq == self._forwarded_seq:
+            return
+        self._forwarded_seq = pose.seq
+        self.link.send_vision(pose, kind)
+
+    def _transition(self, tr: Transition) -> None:
+        text = f"{tr.old.value} -> {tr.new.value}: {tr.reason}"
+        (log.warning if tr.failsafe else log.info)("mode %s", text)
+        self.flightlog.event(tr.t, "transition", text, old=tr.old.value, new=tr.new.value,
+                             reason=tr.reason, failsafe=tr.failsafe)
+        if self.bridge is not None:
+            self.bridge.event("failsafe" if tr.failsafe else "mode", text)
+        self._status(f"{tr.new.value}: {tr.reason}")
+
+    async def _command(self, action: str, cmd: int, params: tuple) -> None:
+        try:
+            res = await self.link.command_long(cmd, params)
+        finally:
+            self._inflight.discard(action)
+            self._issued[action] = self.clock()
+        text = f"{action}: " + ("accepted" if res.ok else f"not accepted ({res.result}, {res.text})")
+        (log.info if res.ok else log.warning)("command %s", text)
+        self.flightlog.event(self.clock(), "command", text, accepted=res.ok)
+
+    async def _orderly_stop(self) -> None:
+        """SIGTERM in flight: land (or hold) as configured, then let go."""
+        t = self.clock()
+        how = self.cfg.flight.on_stop
+        ok, why = self.core.command(t, how)
+        log.info("stopping: %s (%s)", how, why)
+        self.flightlog.event(t, "stop", f"stop requested: {how}: {why}")
+        if self.notifier is not None:
+            self.notifier.stopping()
+        if how != "land" or not ok:
+            return
+        deadline = t + STOP_TIMEOUT
+        done = (lambda: self.core.supervisor.mode not in FLYING
+                or self.clock() > deadline)
+        await self._loop(asyncio.Event(), until=done)
+
+    # -- helpers -------------------------------------------------------------------------
+    def _spawn(self, coro) -> None:
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+
+    def _task_done(self, task: asyncio.Task) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("background task failed: %r", task.exception())
+
+    def _state(self, tick) -> object:
+        from companion.bridge import VehicleState
+
+        e = tick.estimate
+        return VehicleState(self.cfg.vehicle.id, tick.t, e.position, e.velocity, e.q,
+                            tick.mode.value, tick.field_version, e.health.value,
+                            self.link.telemetry.heartbeat_age)
+
+    def _boot_ms(self, t: float) -> int:
+        return int((t - self._boot) * 1000) & 0xFFFFFFFF
+
+    def _status(self, text: str) -> None:
+        if self.notifier is not None:
+            self.notifier.status(text)
+
+    async def _close(self) -> None:
+        for task in list(self._tasks):
+            task.cancel()
+        for task in list(self._tasks):
+            with contextlib.suppress(BaseException):
+                await task
+        if self.bridge is not None:
+            with contextlib.suppress(Exception):
+                await asyncio.to_thread(self.bridge.close)
+        for part in (self.mocap, self.link):
+            if part is not None:
+                with contextlib.suppress(Exception):
+                    await part.close()
+        if self.flightlog is not None:
+            if self.core is not None:
+                self.flightlog.event(self.clock(), "stop", "service stopped",
+                                     mode=self.core.supervisor.mode.value)
+            self.flightlog.close()
