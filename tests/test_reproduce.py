@@ -1,0 +1,33 @@
+"""`flatfield reproduce`: every scenario row of the paper's simulation section passes
+(lockstep, seeded), its figures are written, and the table agrees with the JSON."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from companion.cli import main
+
+pytestmark = pytest.mark.timeout(300)
+
+
+def test_reproduce_every_row_passes(tmp_path, capsys):
+    rc = main(["reproduce", "--out", str(tmp_path), "--seed", "0"])
+    out = capsys.readouterr().out
+    print(out)
+    res = json.loads((tmp_path / "results.json").read_text())
+    rows = {r["name"]: r for r in res["rows"]}
+    failed = [n for n, r in rows.items() if not r["pass"]]
+    assert rc == 0 and not failed, failed
+    assert len(rows) == 9
+    lc = rows["limit cycle (Fig. 4)"]
+    assert lc["radial_rms_m"] <= 0.01 and lc["altitude_rms_m"] <= 0.01
+    assert rows["ablation: limit cycle without feed-forward"]["ratio"] > 10
+    sides = [r["side"] for n, r in rows.items() if n.startswith("obstacle at")]
+    assert sides == ["left", "right"]
+    table = (tmp_path / "results.md").read_text()
+    assert table.count("PASS") == 9 and "FAIL" not in table
+    for name in ("fig3_flow_derivatives.png", "fig4_limit_cycle.png", "fig6_log_spiral.png",
+                 "fig8_obstacle.png", "speed_sweep.png"):
+        assert (tmp_path / name).stat().st_size > 20_000
+    assert res["wall_s"] < 120
