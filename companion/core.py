@@ -98,6 +98,7 @@ class FlightCore:
 
     def on_telemetry(self, tel: VehicleTelemetry) -> None:
         self.telemetry = tel
+        self.estimator.set_on_ground(tel.landed)
         if tel.body_rates is not None:
             self.estimator.add_rates(tel.t, tel.body_rates)
 

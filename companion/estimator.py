@@ -59,6 +59,8 @@ class EstimatorParams:
     lost_sigma: float = 0.25  # m
     max_quat_norm_error: float = 0.1  # |q| outside 1 +/- this: not a rotation
     rate_hold: float = 0.1  # s: body-rate samples wait this long for older poses
+    reset_after: float = 0.1  # s of consecutive, mutually consistent outliers: re-initialise
+    max_jump_speed: float = 10.0  # m/s: consecutive outliers further apart are scattered
 
 
 class PoseVerdict:
@@ -68,6 +70,7 @@ class PoseVerdict:
     INVALID = "invalid"
     NOT_TRACKED = "not_tracked"
     OUTLIER = "outlier"
+    RESET = "reset"  # a run of consistent outliers: the filter was re-initialised on them
 
 
 class _EKF(ExtendedKalmanFilter):
@@ -93,8 +96,10 @@ class Estimator:
         self.thrust_n = self.params.mass * self.params.g  # hover until told otherwise
         self._thrust_log: deque[tuple[float, float]] = deque(maxlen=256)
         self._rates: deque[tuple[float, np.ndarray]] = deque(maxlen=256)  # not yet fused
+        self._rejected: deque[tuple[float, np.ndarray]] = deque(maxlen=64)  # consecutive outliers
+        self.on_ground = False
         self.counts = {k: 0 for k in ("fused", "duplicate", "out_of_order", "invalid",
-                                      "not_tracked", "outlier", "rates")}
+                                      "not_tracked", "outlier", "reset", "rates")}
 
     # -- inputs ------------------------------------------------------------------------
     def set_thrust(self, t: float, thrust_n: float) -> None:
@@ -131,13 +136,39 @@ class Estimator:
         S = _H_POSE @ kf.P @ _H_POSE.T + R
         d2 = float(z @ np.linalg.solve(S, z))
         if d2 > pz.gate_chi2:
-            return self._count(PoseVerdict.OUTLIER)
+            return self._outlier(pose, p, q)
+        self._rejected.clear()
         kf.x[:] = 0.0
         kf.update(z[:, None], lambda x: _H_POSE, lambda x: _H_POSE @ x, R=R)
         self._inject()
         self.last_pose_t = pose.t
         self.last_seq = pose.seq
         return self._count(PoseVerdict.FUSED)
+
+    def _outlier(self, pose: MocapPose, p: np.ndarray, q: np.ndarray) -> str:
+        """A gated pose. One is a glitch; a run of them lasting ``reset_after`` s that
+        agree with each other means the filter, not the mocap, is wrong (an unmodelled
+        force, a thrust model far off): re-initialise on the poses, as EKF2 resets on
+        external vision after its innovation test has failed for a while."""
+        self._rejected.append((pose.t, p))
+        first_t, first_p = self._rejected[0]
+        if pose.t - first_t < self.params.reset_after or len(self._rejected) < 3:
+            return self._count(PoseVerdict.OUTLIER)
+        span = pose.t - first_t
+        steps = np.linalg.norm(np.diff([x for _, x in self._rejected], axis=0), axis=1)
+        if steps.max() > self.params.max_jump_speed * span:  # scattered: keep rejecting
+            return self._count(PoseVerdict.OUTLIER)
+        v = (p - first_p) / span
+        self._rejected.clear()
+        self._initialise(pose.t, p, q)
+        self.kf.v = v
+        self.last_seq = pose.seq
+        return self._count(PoseVerdict.RESET)
+
+    def set_on_ground(self, on_ground: bool) -> None:
+        """The autopilot's landed state: on the ground the ground holds the vehicle, so
+        the thrust model must not predict it sinking (or sliding) below idle thrust."""
+        self.on_ground = bool(on_ground)
 
     def add_rates(self, t: float, rates) -> bool:
         """Queue autopilot-measured body rates (rad/s, FRD) valid at time t.
@@ -226,6 +257,8 @@ class Estimator:
         """One constant-thrust step of the nominal state; returns the new q (and R used)."""
         R = quat_to_matrix(q)
         a = np.array([0.0, 0.0, self.params.g]) - (f / self.params.mass) * R[:, 2]
+        if self.on_ground:
+            a = np.array([0.0, 0.0, min(a[2], 0.0)])  # normal force and friction
         p += v * dt + 0.5 * a * dt * dt
         v += a * dt
         return quat_multiply(q, axis_angle_to_quat(w * dt)), R

@@ -23,8 +23,10 @@ import dataclasses
 import json
 import logging
 import math
+import multiprocessing
 import time
 from collections import deque
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from companion.autopilot import Flavour, flavour
@@ -118,6 +120,8 @@ class CompanionService:
         self._forwarded_seq: int | None = None
         self._boot = clock()
         self._next_state = 0.0
+        self._latency_seq: int | None = None
+        self._cert_pool: ProcessPoolExecutor | None = None
         self._inflight: set[str] = set()
         self._issued: dict[str, float] = {}
 
@@ -183,9 +187,19 @@ class CompanionService:
         check = functools.partial(validate_field_update, limits=limits_of(cfg),
                                   default_region=certify_region(cfg), default_yaw=cfg.flight.yaw)
 
+        # Certification is numpy-heavy Python (tens to hundreds of ms): in a thread it
+        # would hold the GIL long enough to starve the control loop and the mocap socket
+        # (measured: a 150 ms pose gap, a coasting failsafe, on a loaded 2-core machine),
+        # so it runs in a process of its own; only compiling the accepted field's code
+        # (a few ms) is left to the bridge's thread, so the loop never compiles.
+        self._cert_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        await loop.run_in_executor(self._cert_pool, check, b"{}")  # start it now, not mid-flight
+
         def validate(payload: bytes):  # bridge worker thread
-            decision = check(payload)
-            if not decision.accepted:
+            decision = self._cert_pool.submit(check, payload).result()
+            if decision.accepted and decision.update is not None:
+                decision.update.field.evaluator(4)
+            else:
                 loop.call_soon_threadsafe(self._rejected, decision.reason)
             return decision
 
@@ -219,7 +233,7 @@ class CompanionService:
     # -- inputs (called on the loop) ----------------------------------------------------
     def _on_pose(self, pose: MocapPose) -> None:
         verdict = self.core.on_pose(pose)
-        if verdict == "fused":
+        if verdict in ("fused", "reset"):
             self._last_pose = pose
 
     def _on_imu(self, t: float, accel_body) -> None:
@@ -307,8 +321,11 @@ class CompanionService:
             mask, q, rates, thrust = self.flavour.wire(sp, out.log.estimate.q)
             self.link.send_attitude_target(mask, q, rates, thrust, self._boot_ms(t))
             self.stats.setpoints += 1
-            if self._last_pose is not None:
-                self.stats.pose_to_setpoint.append(self.clock() - self._last_pose.t_arrival)
+            pose = self._last_pose
+            if pose is not None and pose.seq != self._latency_seq:
+                # Mocap arrival to the first setpoint that used it.
+                self._latency_seq = pose.seq
+                self.stats.pose_to_setpoint.append(self.clock() - pose.t_arrival)
         self.stats.ticks += 1
         self.flightlog.tick(out.log)
         if self.bridge is not None and t >= self._next_state:
@@ -397,6 +414,8 @@ class CompanionService:
         if self.bridge is not None:
             with contextlib.suppress(Exception):
                 await asyncio.to_thread(self.bridge.close)
+        if self._cert_pool is not None:
+            self._cert_pool.shutdown(wait=False, cancel_futures=True)
         for part in (self.mocap, self.link):
             if part is not None:
                 with contextlib.suppress(Exception):
@@ -404,5 +423,9 @@ class CompanionService:
         if self.flightlog is not None:
             if self.core is not None:
                 self.flightlog.event(self.clock(), "stop", "service stopped",
-                                     mode=self.core.supervisor.mode.value)
+                                     mode=self.core.supervisor.mode.value,
+                                     poses=dict(self.core.estimator.counts),
+                                     link=dataclasses.asdict(self.link.stats) if self.link else None,
+                                     mocap=dataclasses.asdict(self.mocap.counters) if self.mocap else None,
+                                     overruns=self.stats.overruns)
             self.flightlog.close()

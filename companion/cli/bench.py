@@ -1,7 +1,7 @@
 """`flatfield bench TARGET [--json]`: measure this machine and print the figures.
 
-A target is a module with ``measure(quick: bool) -> dict`` (the figures, JSON-ready) and
-``format_table(figures: dict) -> str`` (the human-readable table).
+A target is a module with ``measure(quick: bool, **options) -> dict`` (the figures,
+JSON-ready) and ``format_table(figures: dict) -> str`` (the human-readable table).
 """
 from __future__ import annotations
 
@@ -9,9 +9,11 @@ import argparse
 import importlib
 import json
 
-TARGETS = {
-    "fields": "fields.benchmark",
-    "plant": "sitl_plant.bench",
+TARGETS = {  # name -> (module, options for its measure())
+    "fields": ("fields.benchmark", {}),
+    "plant": ("sitl_plant.bench", {}),
+    "tick": ("companion.bench", {"what": "tick"}),
+    "loop": ("companion.bench", {"what": "loop"}),
 }
 
 
@@ -23,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    module = importlib.import_module(TARGETS[args.target])
-    figures = module.measure(quick=args.quick)
+    name, options = TARGETS[args.target]
+    module = importlib.import_module(name)
+    figures = module.measure(quick=args.quick, **options)
     print(json.dumps(figures, indent=2) if args.json else module.format_table(figures))
     return 0

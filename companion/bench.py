@@ -1,0 +1,156 @@
+"""`flatfield bench tick` and `flatfield bench loop`: the companion's own figures.
+
+* tick: one control tick as the service runs it -- estimate predicted to now, the
+  field's flow derivatives, the endogenous transform, the SE(3) controller, the
+  autopilot encoding and the SET_ATTITUDE_TARGET bytes -- on a vehicle following the
+  paper's limit cycle (brought there in lockstep), plus the cost of fusing one mocap pose.
+  Goals: median <= 100 us, p99 <= 300 us.
+* loop: the real UDP path. The bundled plant runs as its own process; the service runs
+  here at ``control.rate_hz`` = 500 with NatNet mocap at 120 Hz, takes off and follows the
+  limit cycle; the figures are the tick periods (jitter against 2 ms), late ticks, and
+  the latency from a mocap pose's arrival to the first setpoint sent after it.
+  Goal: p99 period jitter <= 1 ms.
+"""
+from __future__ import annotations
+
+import asyncio
+import statistics
+import sys
+import time
+
+import numpy as np
+
+__all__ = ["measure", "format_table", "measure_tick", "measure_loop"]
+
+GOALS = {"tick_median_us": 100.0, "tick_p99_us": 300.0, "loop_jitter_p99_ms": 1.0}
+
+
+def _pct(values, q: float) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
+
+
+def measure_tick(n: int) -> dict:
+    import fields
+    from companion.config import Config
+    from companion.sim import LockstepSim
+    from companion.values import FlightMode, MocapPose
+    from fields.paper import limit_cycle
+    from pymavlink.dialects.v20 import common as mavlink
+
+    sim = LockstepSim(Config(), fields.from_spec(limit_cycle(1.4)), start=(0.5, 0.0, 0.0))
+    sim.run(12.0)  # take off, enter, follow
+    core = sim.core
+    assert core.supervisor.mode is FlightMode.FOLLOW, core.supervisor.mode
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    flavour = sim.flavour
+    t = sim.plant.t
+    est = core.estimator.estimate(t)
+    tick_us, pose_us = [], []
+    seq = 10_000_000
+    for k in range(n):
+        t += 0.005
+        if k % 2 == 0:  # ~120 Hz of poses against 200 Hz of ticks
+            seq += 1
+            pose = MocapPose(t - 0.005, est.position, est.q, seq, True, 0.0, t)
+            a = time.perf_counter()
+            core.on_pose(pose)
+            pose_us.append((time.perf_counter() - a) * 1e6)
+        a = time.perf_counter()
+        out = core.tick(t)
+        sp = out.setpoint
+        mask, q, rates, thrust = flavour.wire(sp, out.log.estimate.q)
+        buf = mav.set_attitude_target_encode(int(t * 1000) & 0xFFFFFFFF, 1, 1, mask, q,
+                                             rates[0], rates[1], rates[2], thrust).pack(mav)
+        tick_us.append((time.perf_counter() - a) * 1e6)
+        est = out.log.estimate
+    assert len(buf) > 0
+    return {"ticks": n, "tick_median_us": statistics.median(tick_us),
+            "tick_p99_us": _pct(tick_us, 99), "tick_max_us": max(tick_us),
+            "pose_median_us": statistics.median(pose_us), "pose_p99_us": _pct(pose_us, 99)}
+
+
+def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
+    import tempfile
+    from pathlib import Path
+
+    from companion.config import config_from_dict
+    from companion.demo import _spawn, _stop, free_port
+    from companion.service import CompanionService
+    from companion.values import FlightMode
+
+    with tempfile.TemporaryDirectory() as tmp:
+        p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
+        plant = _spawn([sys.executable, "-m", "sitl_plant",
+                        "--mavlink", f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}",
+                        "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}"], Path(tmp) / "plant.log")
+        cfg = config_from_dict({
+            "control": {"rate_hz": rate_hz},
+            "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},
+            "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
+            "zenoh": {"enabled": False}, "log": {"dir": tmp}})
+        service = CompanionService(cfg)
+
+        async def main():
+            stop = asyncio.Event()
+            task = asyncio.ensure_future(service.run(stop))
+            t_end = None
+            while not task.done():
+                await asyncio.sleep(0.1)
+                mode = service.core.supervisor.mode if service.core else None
+                if mode is FlightMode.FOLLOW and t_end is None:
+                    t_end = time.monotonic() + follow_s
+                    service.stats.periods.clear()
+                    service.stats.pose_to_setpoint.clear()
+                    service.stats.compute.clear()
+                    ticks0 = service.stats.ticks
+                if t_end is not None and time.monotonic() >= t_end:
+                    stats = service.stats
+                    snap = (list(stats.periods), list(stats.pose_to_setpoint),
+                            list(stats.compute), stats.ticks - ticks0, stats.overruns)
+                    stop.set()
+                    await task
+                    return snap
+            raise RuntimeError(f"the service stopped before following (exit {task.result()})")
+
+        try:
+            periods, latency, compute, ticks, overruns = asyncio.run(main())
+        finally:
+            _stop(plant)
+    period = 1.0 / rate_hz
+    jitter = [abs(x - period) * 1e3 for x in periods]
+    return {"rate_hz": rate_hz, "follow_s": follow_s, "ticks": ticks,
+            "achieved_hz": ticks / follow_s, "overruns": overruns,
+            "jitter_p50_ms": _pct(jitter, 50), "jitter_p99_ms": _pct(jitter, 99),
+            "jitter_max_ms": max(jitter) if jitter else float("nan"),
+            "compute_p50_us": _pct(compute, 50) * 1e6, "compute_p99_us": _pct(compute, 99) * 1e6,
+            "pose_to_setpoint_p50_ms": _pct(latency, 50) * 1e3,
+            "pose_to_setpoint_p99_ms": _pct(latency, 99) * 1e3}
+
+
+def measure(quick: bool = False, what: str = "tick") -> dict:
+    if what == "tick":
+        return {"what": "tick", "quick": quick, "goals": GOALS,
+                **measure_tick(2000 if quick else 20000)}
+    return {"what": "loop", "quick": quick, "goals": GOALS,
+            **measure_loop(4.0 if quick else 15.0)}
+
+
+def format_table(f: dict) -> str:
+    g = f["goals"]
+    if f["what"] == "tick":
+        return "\n".join([
+            "companion control tick" + (" (quick)" if f["quick"] else ""),
+            f"  estimate -> field -> flatness -> SE(3) -> MAVLink bytes, {f['ticks']} ticks:",
+            f"    median {f['tick_median_us']:7.1f} us   (goal <= {g['tick_median_us']:.0f})",
+            f"    p99    {f['tick_p99_us']:7.1f} us   (goal <= {g['tick_p99_us']:.0f})",
+            f"    max    {f['tick_max_us']:7.1f} us",
+            f"  mocap pose fused: median {f['pose_median_us']:.1f} us, p99 {f['pose_p99_us']:.1f} us"])
+    return "\n".join([
+        "companion loop over UDP" + (" (quick)" if f["quick"] else ""),
+        f"  {f['rate_hz']:.0f} Hz for {f['follow_s']:.0f} s following the limit cycle: "
+        f"{f['achieved_hz']:.1f} Hz achieved, {f['overruns']} late ticks",
+        f"  period jitter: p50 {f['jitter_p50_ms']:.3f} ms, p99 {f['jitter_p99_ms']:.3f} ms "
+        f"(goal <= {g['loop_jitter_p99_ms']:.0f}), max {f['jitter_max_ms']:.2f} ms",
+        f"  tick compute: p50 {f['compute_p50_us']:.0f} us, p99 {f['compute_p99_us']:.0f} us",
+        f"  mocap arrival -> setpoint sent: p50 {f['pose_to_setpoint_p50_ms']:.2f} ms, "
+        f"p99 {f['pose_to_setpoint_p99_ms']:.2f} ms"])
