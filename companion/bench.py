@@ -29,42 +29,44 @@ def _pct(values, q: float) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
 
 
-def measure_tick(n: int) -> dict:
+def measure_tick(seconds: float) -> dict:
+    """Time the core's tick (plus autopilot encoding and MAVLink packing) and pose fusion
+    while the lockstep plant flies the limit cycle: real poses, real states."""
     import fields
     from companion.config import Config
     from companion.sim import LockstepSim
-    from companion.values import FlightMode, MocapPose
+    from companion.values import FlightMode
     from fields.paper import limit_cycle
     from pymavlink.dialects.v20 import common as mavlink
 
     sim = LockstepSim(Config(), fields.from_spec(limit_cycle(1.4)), start=(0.5, 0.0, 0.0))
     sim.run(12.0)  # take off, enter, follow
     core = sim.core
-    assert core.supervisor.mode is FlightMode.FOLLOW, core.supervisor.mode
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
     flavour = sim.flavour
-    t = sim.plant.t
-    est = core.estimator.estimate(t)
-    tick_us, pose_us = [], []
-    seq = 10_000_000
-    for k in range(n):
-        t += 0.005
-        if k % 2 == 0:  # ~120 Hz of poses against 200 Hz of ticks
-            seq += 1
-            pose = MocapPose(t - 0.005, est.position, est.q, seq, True, 0.0, t)
-            a = time.perf_counter()
-            core.on_pose(pose)
-            pose_us.append((time.perf_counter() - a) * 1e6)
-        a = time.perf_counter()
-        out = core.tick(t)
-        sp = out.setpoint
-        mask, q, rates, thrust = flavour.wire(sp, out.log.estimate.q)
-        buf = mav.set_attitude_target_encode(int(t * 1000) & 0xFFFFFFFF, 1, 1, mask, q,
-                                             rates[0], rates[1], rates[2], thrust).pack(mav)
-        tick_us.append((time.perf_counter() - a) * 1e6)
-        est = out.log.estimate
-    assert len(buf) > 0
-    return {"ticks": n, "tick_median_us": statistics.median(tick_us),
+    tick_us, pose_us, modes = [], [], set()
+    tick, on_pose, perf = core.tick, core.on_pose, time.perf_counter
+
+    def timed_tick(t):
+        a = perf()
+        out = tick(t)
+        mask, q, rates, thrust = flavour.wire(out.setpoint, out.log.estimate.q)
+        mav.set_attitude_target_encode(int(t * 1000) & 0xFFFFFFFF, 1, 1, mask, q,
+                                       rates[0], rates[1], rates[2], thrust).pack(mav)
+        tick_us.append((perf() - a) * 1e6)
+        modes.add(out.log.mode)
+        return out
+
+    def timed_pose(pose):
+        a = perf()
+        v = on_pose(pose)
+        pose_us.append((perf() - a) * 1e6)
+        return v
+
+    core.tick, core.on_pose = timed_tick, timed_pose
+    sim.run(seconds)
+    assert modes == {FlightMode.FOLLOW}, modes
+    return {"ticks": len(tick_us), "tick_median_us": statistics.median(tick_us),
             "tick_p99_us": _pct(tick_us, 99), "tick_max_us": max(tick_us),
             "pose_median_us": statistics.median(pose_us), "pose_p99_us": _pct(pose_us, 99)}
 
@@ -130,7 +132,7 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
 def measure(quick: bool = False, what: str = "tick") -> dict:
     if what == "tick":
         return {"what": "tick", "quick": quick, "goals": GOALS,
-                **measure_tick(2000 if quick else 20000)}
+                **measure_tick(5.0 if quick else 30.0)}
     return {"what": "loop", "quick": quick, "goals": GOALS,
             **measure_loop(4.0 if quick else 15.0)}
 

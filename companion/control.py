@@ -82,6 +82,12 @@ class ControlOutput:
     tilt: float  # rad, of the desired attitude
 
 
+def _cross(a, b) -> np.ndarray:
+    # np.cross costs ~10 us on 3-vectors (axis handling); this is the per-tick path.
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
+                     a[0] * b[1] - a[1] * b[0]])
+
+
 def attitude_from_thrust_vector(F, yaw: float) -> tuple:
     """(phi, theta, psi) of the Z-Y-X attitude whose body z axis points along F (NED)
     with heading ``yaw`` -- the same construction as fields.flatness."""
@@ -162,14 +168,14 @@ class SE3Controller:
             w_cmd = Rt_Rd @ w_d - self._kr * e_R
         else:
             w_cmd = w_d
-        w_sat = np.clip(w_cmd, -self._rate_max, self._rate_max)
+        w_sat = np.minimum(np.maximum(w_cmd, -self._rate_max), self._rate_max)
         saturated |= bool(np.any(w_sat != w_cmd))
         a_out = g * np.array([0.0, 0.0, 1.0]) - F / m
         sp = Setpoint(q=tuple(float(x) for x in q_d), body_rates=tuple(float(x) for x in w_sat),
                       thrust=float(u_sat), thrust_n=self.thrust.force(u_sat, weight, hover),
                       form=self.form, saturated=bool(saturated))
         return ControlOutput(sp, tuple(float(x) for x in a_out),
-                             math.acos(min(1.0, F[2] / max(np.linalg.norm(F), 1e-9))))
+                             math.acos(min(1.0, F[2] / max(math.sqrt(float(F @ F)), 1e-9))))
 
     def _rate_feedforward(self, F, R, R_d, ref: Reference, est: Estimate, drag: float,
                           saturated: bool) -> np.ndarray:
@@ -187,7 +193,7 @@ class SE3Controller:
         the tilt rate of ``n = F/|F|`` is ``n x dn/dt`` and the rotation about ``n`` (yaw)
         is the reference's."""
         v = self.vehicle
-        n_F = float(np.linalg.norm(F))
+        n_F = math.sqrt(float(F @ F))
         if n_F < 1e-6:
             return np.zeros(3)
         a_ref = np.asarray(ref.acceleration)
@@ -207,7 +213,7 @@ class SE3Controller:
         F_dot = -v.mass * j_c
         n_dot = (F_dot - n * float(n @ F_dot)) / n_F
         w_ref = quat_to_matrix(ref.q) @ (np.asarray(ref.body_rates) + self.lead * np.asarray(ref.body_accel))
-        w_world = np.cross(n, n_dot) + float(w_ref @ n) * n
+        w_world = _cross(n, n_dot) + float(w_ref @ n) * n
         return R_d.T @ w_world
 
     def _saturate(self, F: np.ndarray, weight: float, hover: float) -> tuple[np.ndarray, bool]:

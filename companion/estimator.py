@@ -42,6 +42,22 @@ _H_POSE = np.hstack([np.eye(6), np.zeros((6, 6))])
 _H_POSE[3:6, 0:6] = 0.0
 _H_POSE[3:6, 6:9] = np.eye(3)
 _H_RATE = np.hstack([np.zeros((3, 9)), np.eye(3)])
+_I3, _I12 = np.eye(3), np.eye(12)
+_HAT_E3 = hat([0.0, 0.0, 1.0])
+
+
+def _block(*pairs) -> np.ndarray:
+    """12x12 with identity 3x3 blocks at the given (row block, column block) pairs."""
+    m = np.zeros((12, 12))
+    for i, j in pairs:
+        m[3 * i:3 * i + 3, 3 * j:3 * j + 3] = _I3
+    return m
+
+
+# Process-noise structure: position/velocity from white acceleration, attitude/rate
+# from white rate change (blocks 0 p, 1 v, 2 attitude, 3 rate).
+_Q_PP, _Q_PV, _Q_VV = _block((0, 0)), _block((0, 1), (1, 0)), _block((1, 1))
+_Q_AA, _Q_AW, _Q_WW = _block((2, 2)), _block((2, 3), (3, 2)), _block((3, 3))
 
 
 @dataclass(frozen=True)
@@ -276,20 +292,16 @@ class Estimator:
             if dt <= 0:
                 continue
             q_new, R = self._step_nominal(kf.p, kf.v, kf.q, kf.w, f, dt)
-            F = np.eye(12)
-            F[0:3, 3:6] = np.eye(3) * dt
-            F[3:6, 6:9] = (f / pz.mass) * R @ hat([0.0, 0.0, 1.0]) * dt
+            F = _I12.copy()
+            F[0:3, 3:6] = _I3 * dt
+            F[3:6, 6:9] = (f / pz.mass) * R @ _HAT_E3 * dt
             F[6:9, 6:9] -= hat(kf.w) * dt
-            F[6:9, 9:12] = np.eye(3) * dt
-            Q = np.zeros((12, 12))
+            F[6:9, 9:12] = _I3 * dt
             # White acceleration / rate-change noise integrated over dt (position and
             # attitude pick up the dt^3/3 terms).
-            Q[0:3, 0:3] = np.eye(3) * qa * dt ** 3 / 3
-            Q[0:3, 3:6] = Q[3:6, 0:3] = np.eye(3) * qa * dt ** 2 / 2
-            Q[3:6, 3:6] = np.eye(3) * qa * dt
-            Q[6:9, 6:9] = np.eye(3) * qw * dt ** 3 / 3
-            Q[6:9, 9:12] = Q[9:12, 6:9] = np.eye(3) * qw * dt ** 2 / 2
-            Q[9:12, 9:12] = np.eye(3) * qw * dt
+            d2, d3 = dt * dt / 2, dt ** 3 / 3
+            Q = (qa * d3) * _Q_PP + (qa * d2) * _Q_PV + (qa * dt) * _Q_VV + \
+                (qw * d3) * _Q_AA + (qw * d2) * _Q_AW + (qw * dt) * _Q_WW
             kf.F, kf.Q = F, Q
             kf.x[:] = 0.0
             kf.predict()  # P = F P F^T + Q (the error state stays zero)

@@ -33,7 +33,7 @@ from companion.autopilot import Flavour, flavour
 from companion.config import Config
 from companion.core import FlightCore, limits_of
 from companion.supervisor import FLYING
-from companion.values import MocapPose, Transition
+from companion.values import Health, MocapPose, Transition
 from fields.certification import Box, certify
 from fields.field import Field
 from fields.flatness import YawMode
@@ -121,6 +121,7 @@ class CompanionService:
         self._boot = clock()
         self._next_state = 0.0
         self._latency_seq: int | None = None
+        self._ready = False
         self._cert_pool: ProcessPoolExecutor | None = None
         self._inflight: set[str] = set()
         self._issued: dict[str, float] = {}
@@ -256,8 +257,6 @@ class CompanionService:
             log.error("%s", exc)
             await self._close()
             return EX_CONFIG
-        if self.notifier is not None:
-            self.notifier.ready()
         try:
             await self._loop(stop)
             if self.core.supervisor.mode in FLYING:
@@ -327,6 +326,11 @@ class CompanionService:
                 self._latency_seq = pose.seq
                 self.stats.pose_to_setpoint.append(self.clock() - pose.t_arrival)
         self.stats.ticks += 1
+        if not self._ready and out.log.estimate.health is Health.FRESH:
+            # Link and mocap are open since start-up; ready once the estimate is too.
+            self._ready = True
+            if self.notifier is not None:
+                self.notifier.ready(f"{core.supervisor.mode.value}: link, mocap and estimator up")
         self.flightlog.tick(out.log)
         if self.bridge is not None and t >= self._next_state:
             self._next_state = max(self._next_state + 1.0 / self.cfg.zenoh.state_hz, t)
