@@ -31,7 +31,7 @@ import numpy as np
 
 from companion.values import Estimate, Reference, Setpoint, SetpointForm
 from fields.flatness import G0
-from fields.rotation import euler_to_quat_parts, quat_to_matrix
+from fields.rotation import euler_to_quat_parts
 
 __all__ = ["Gains", "VehicleModel", "ThrustModel", "SE3Controller", "ControlOutput",
            "attitude_from_thrust_vector"]
@@ -82,10 +82,28 @@ class ControlOutput:
     tilt: float  # rad, of the desired attitude
 
 
-def _cross(a, b) -> np.ndarray:
-    # np.cross costs ~10 us on 3-vectors (axis handling); this is the per-tick path.
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2],
-                     a[0] * b[1] - a[1] * b[0]])
+_Z3 = (0.0, 0.0, 0.0)
+
+
+def _rows(q) -> tuple:
+    """Rows of R (body-to-NED) from [w, x, y, z], plain floats (fields.rotation's
+    formula; checked against it in the tests)."""
+    w, x, y, z = (float(c) for c in q)
+    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
+
+
+def _col(R, i: int) -> tuple:
+    return (R[0][i], R[1][i], R[2][i])
+
+
+def _dot(a, b) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a, b) -> tuple:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
 
 
 def attitude_from_thrust_vector(F, yaw: float) -> tuple:
@@ -118,6 +136,9 @@ class SE3Controller:
         self._ki = np.array(gains.ki)
         self._kr = np.array(gains.kr)
         self._rate_max = np.array(vehicle.max_rate)
+        self._kx3, self._kv3, self._kr3 = (tuple(float(x) for x in k) for k in
+                                           (gains.kx, gains.kv, gains.kr))
+        self._rate_max3 = tuple(float(x) for x in vehicle.max_rate)
         self.integral = np.zeros(3)
         self._f_prev = vehicle.mass * vehicle.g  # N, last collective thrust commanded
 
@@ -128,57 +149,69 @@ class SE3Controller:
     def update(self, est: Estimate, ref: Reference, hover: float, dt: float,
                drag: float = 0.0) -> ControlOutput:
         """drag: rotor-drag coefficient (1/s, body x-y; companion.drag), compensated at
-        the reference velocity."""
+        the reference velocity.
+
+        Written on plain floats: this runs every tick, and numpy's per-call overhead on
+        3-vectors would be most of its cost."""
         v = self.vehicle
         m, g = v.mass, v.g
         weight = m * g
-        ex = np.subtract(est.position, ref.position)
-        ev = np.subtract(est.velocity, ref.velocity)
-        a_c = -self._kx * ex - self._kv * ev
+        kx, kv = self._kx3, self._kv3
+        P, Pr, V, Vr = est.position, ref.position, est.velocity, ref.velocity
+        ex = (P[0] - Pr[0], P[1] - Pr[1], P[2] - Pr[2])
+        ev = (V[0] - Vr[0], V[1] - Vr[1], V[2] - Vr[2])
+        a_c = [-kx[i] * ex[i] - kv[i] * ev[i] for i in range(3)]
         if self.feedforward:
             # Lead by the actuation lag: the thrust vector commanded now is realised
             # about `lead` s later (attitude loop, motor lag), so command the reference
             # acceleration of then, from the jerk and snap the flatness chain provides.
             tau = self.lead
-            a_c += (np.asarray(ref.acceleration) + tau * np.asarray(ref.jerk)
-                    + (0.5 * tau * tau) * np.asarray(ref.snap))
-        R = quat_to_matrix(est.q)
+            A, J, S = ref.acceleration, ref.jerk, ref.snap
+            h = 0.5 * tau * tau
+            for i in range(3):
+                a_c[i] += A[i] + tau * J[i] + h * S[i]
+        R = _rows(est.q)
+        b1, b2, b3 = _col(R, 0), _col(R, 1), _col(R, 2)
         if drag > 0.0:
-            vb = R.T @ np.asarray(ref.velocity)
-            a_c += drag * (R[:, 0] * vb[0] + R[:, 1] * vb[1])
+            c1, c2 = drag * _dot(b1, Vr), drag * _dot(b2, Vr)
+            for i in range(3):
+                a_c[i] += c1 * b1[i] + c2 * b2[i]
         if self._ki.any():
-            self.integral = np.clip(self.integral + ex * dt, -1e3, 1e3)
+            self.integral = np.clip(self.integral + np.array(ex) * dt, -1e3, 1e3)
             a_i = np.clip(self._ki * self.integral, -self.gains.integral_limit,
                           self.gains.integral_limit)
-            a_c -= a_i
-        F, saturated = self._saturate(m * (np.array([0.0, 0.0, g]) - a_c), weight, hover)
+            a_c = [a_c[i] - float(a_i[i]) for i in range(3)]
+        F, saturated = self._saturate((-m * a_c[0], -m * a_c[1], m * (g - a_c[2])), weight, hover)
         phi, theta, psi = attitude_from_thrust_vector(F, ref.yaw)
         q_d = euler_to_quat_parts(phi, theta, psi, math)
-        R_d = quat_to_matrix(q_d)
-        f = float(F @ R[:, 2])  # thrust along the current body axis
+        R_d = _rows(q_d)
+        f = _dot(F, b3)  # thrust along the current body axis
         u = self.thrust.normalized(f, weight, hover)
         u_sat = min(max(u, self.thrust.min_thrust), self.thrust.max_thrust)
         saturated |= u_sat != u
-        w_d = self._rate_feedforward(F, R, R_d, ref, est, drag, saturated) if self.feedforward else np.zeros(3)
+        w_d = (self._rate_feedforward(F, R, R_d, ref, est, drag, saturated)
+               if self.feedforward else (0.0, 0.0, 0.0))
         self._f_prev = f
         if self.form is SetpointForm.RATES:
-            Rt_Rd = R.T @ R_d
-            E = 0.5 * (Rt_Rd.T - Rt_Rd)  # = (R_d^T R - R^T R_d) / 2
-            e_R = np.array([E[2, 1], E[0, 2], E[1, 0]])
-            w_cmd = Rt_Rd @ w_d - self._kr * e_R
+            # w = R^T R_d w_d - k_R e_R, e_R = vee(R_d^T R - R^T R_d) / 2
+            M = [[sum(R[k][i] * R_d[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+            e_R = (0.5 * (M[1][2] - M[2][1]), 0.5 * (M[2][0] - M[0][2]), 0.5 * (M[0][1] - M[1][0]))
+            kr = self._kr3
+            w_cmd = tuple(_dot(M[i], w_d) - kr[i] * e_R[i] for i in range(3))
         else:
-            w_cmd = w_d
-        w_sat = np.minimum(np.maximum(w_cmd, -self._rate_max), self._rate_max)
-        saturated |= bool(np.any(w_sat != w_cmd))
-        a_out = g * np.array([0.0, 0.0, 1.0]) - F / m
-        sp = Setpoint(q=tuple(float(x) for x in q_d), body_rates=tuple(float(x) for x in w_sat),
-                      thrust=float(u_sat), thrust_n=self.thrust.force(u_sat, weight, hover),
-                      form=self.form, saturated=bool(saturated))
-        return ControlOutput(sp, tuple(float(x) for x in a_out),
-                             math.acos(min(1.0, F[2] / max(math.sqrt(float(F @ F)), 1e-9))))
+            w_cmd = tuple(w_d)
+        lim = self._rate_max3
+        w_sat = tuple(min(max(w_cmd[i], -lim[i]), lim[i]) for i in range(3))
+        saturated |= w_sat != w_cmd
+        sp = Setpoint(q=tuple(q_d), body_rates=w_sat, thrust=float(u_sat),
+                      thrust_n=self.thrust.force(u_sat, weight, hover), form=self.form,
+                      saturated=bool(saturated))
+        nF = math.sqrt(_dot(F, F))
+        return ControlOutput(sp, (-F[0] / m, -F[1] / m, g - F[2] / m),
+                             math.acos(min(1.0, F[2] / max(nF, 1e-9))))
 
     def _rate_feedforward(self, F, R, R_d, ref: Reference, est: Estimate, drag: float,
-                          saturated: bool) -> np.ndarray:
+                          saturated: bool) -> tuple:
         """Body rates (desired frame) at which the *commanded* attitude turns.
 
         The reference's own rates are those of the ideal flat trajectory; the attitude
@@ -193,28 +226,41 @@ class SE3Controller:
         the tilt rate of ``n = F/|F|`` is ``n x dn/dt`` and the rotation about ``n`` (yaw)
         is the reference's."""
         v = self.vehicle
-        n_F = math.sqrt(float(F @ F))
+        n_F = math.sqrt(_dot(F, F))
         if n_F < 1e-6:
-            return np.zeros(3)
-        a_ref = np.asarray(ref.acceleration)
-        j_c = np.asarray(ref.jerk) + self.lead * np.asarray(ref.snap)
-        Pxy = np.outer(R[:, 0], R[:, 0]) + np.outer(R[:, 1], R[:, 1])  # body x-y plane
-        if drag > 0.0:
-            j_c = j_c + drag * (Pxy @ a_ref)  # the drag compensation turns too
+            return (0.0, 0.0, 0.0)
+        A, J, S = ref.acceleration, ref.jerk, ref.snap
+        lead = self.lead
+        j_c = [J[i] + lead * S[i] for i in range(3)]
+        b1, b2, b3 = _col(R, 0), _col(R, 1), _col(R, 2)
+        if drag > 0.0:  # the drag compensation turns too
+            c1, c2 = drag * _dot(b1, A), drag * _dot(b2, A)
+            for i in range(3):
+                j_c[i] += c1 * b1[i] + c2 * b2[i]
         if not saturated:  # a clamped command does not move with its inputs
-            ev = np.subtract(est.velocity, ref.velocity)
-            a_now = (np.array([0.0, 0.0, v.g]) - (self._f_prev / v.mass) * R[:, 2]
-                     - drag * (Pxy @ np.asarray(est.velocity)))
-            dp, dv, da = ref.drift if ref.drift is not None else (0.0, 0.0, 0.0)
-            # d/dt of e_x, e_v and a_ref along the vehicle's actual motion.
-            j_c = (j_c + np.asarray(da) - self._kx * (ev - np.asarray(dp))
-                   - self._kv * (a_now - a_ref - np.asarray(dv)))
-        n = F / n_F
-        F_dot = -v.mass * j_c
-        n_dot = (F_dot - n * float(n @ F_dot)) / n_F
-        w_ref = quat_to_matrix(ref.q) @ (np.asarray(ref.body_rates) + self.lead * np.asarray(ref.body_accel))
-        w_world = _cross(n, n_dot) + float(w_ref @ n) * n
-        return R_d.T @ w_world
+            V, Vr = est.velocity, ref.velocity
+            c1, c2, k = drag * _dot(b1, V), drag * _dot(b2, V), self._f_prev / v.mass
+            dp, dv, da = ref.drift if ref.drift is not None else (_Z3, _Z3, _Z3)
+            kx, kv = self._kx3, self._kv3
+            for i in range(3):
+                a_now = (v.g if i == 2 else 0.0) - k * b3[i] - c1 * b1[i] - c2 * b2[i]
+                # d/dt of e_x, e_v and a_ref along the vehicle's actual motion.
+                j_c[i] += (da[i] - kx[i] * (V[i] - Vr[i] - dp[i])
+                           - kv[i] * (a_now - A[i] - dv[i]))
+        n = (F[0] / n_F, F[1] / n_F, F[2] / n_F)
+        Fd = (-v.mass * j_c[0], -v.mass * j_c[1], -v.mass * j_c[2])
+        nFd = _dot(n, Fd)
+        nd = ((Fd[0] - n[0] * nFd) / n_F, (Fd[1] - n[1] * nFd) / n_F, (Fd[2] - n[2] * nFd) / n_F)
+        Rr = _rows(ref.q)
+        wb, wa = ref.body_rates, ref.body_accel
+        wr = (wb[0] + lead * wa[0], wb[1] + lead * wa[1], wb[2] + lead * wa[2])
+        w_ref = (_dot(Rr[0], wr), _dot(Rr[1], wr), _dot(Rr[2], wr))
+        s_n = _dot(w_ref, n)
+        c = _cross(n, nd)
+        w_world = (c[0] + s_n * n[0], c[1] + s_n * n[1], c[2] + s_n * n[2])
+        # R_d^T w_world: columns of R_d dotted with it.
+        return tuple(R_d[0][i] * w_world[0] + R_d[1][i] * w_world[1] + R_d[2][i] * w_world[2]
+                     for i in range(3))
 
     def _saturate(self, F: np.ndarray, weight: float, hover: float) -> tuple[np.ndarray, bool]:
         """Clamp F: vertical component into the thrust range first, then the horizontal
@@ -227,5 +273,5 @@ class SE3Controller:
         sat = fz != F[2]
         if h > h_max:
             k = h_max / h
-            return np.array([F[0] * k, F[1] * k, fz]), True
-        return np.array([F[0], F[1], fz]), sat
+            return (F[0] * k, F[1] * k, fz), True
+        return (F[0], F[1], fz), sat

@@ -23,7 +23,7 @@ from companion.hover import HoverThrustEstimator
 from companion.supervisor import FLYING, Action, Supervisor
 from companion.trajectory import Polynomial, entry, rest_to_rest
 from companion.values import (Estimate, FlightMode, Health, MocapPose, Reference, Setpoint,
-                              SetpointForm, TickLog, Transition, VehicleTelemetry)
+                              SetpointForm, TickLog, VehicleTelemetry)
 from fields.certification import Limits
 from fields.field import Field
 from fields.flatness import G0, YawMode

@@ -222,10 +222,12 @@ class Estimator:
             return Estimate(t, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0),
                             (0.0, 0.0, 0.0), Health.LOST, math.inf, math.inf)
         kf = self.kf
-        p, v, q = kf.p.copy(), kf.v.copy(), kf.q.copy()
+        p, v, q = tuple(kf.p.tolist()), tuple(kf.v.tolist()), tuple(kf.q.tolist())
         # Forward through the queued rate samples: the newest is the best rate for now.
-        w = self._rates[-1][1] if self._rates else kf.w
-        self._propagate_nominal(p, v, q, w, self.t, t)
+        w = tuple((self._rates[-1][1] if self._rates else kf.w).tolist())
+        for dt, f in self._segments(self.t, t):
+            if dt > 0:
+                p, v, q = self._step(p, v, q, w, f, dt)
         age = t - self.last_pose_t
         var = float(max(kf.P[0, 0], kf.P[1, 1], kf.P[2, 2]))
         ahead = max(t - self.t, 0.0)
@@ -236,8 +238,7 @@ class Estimator:
             health = Health.COASTING
         else:
             health = Health.LOST
-        return Estimate(t, tuple(p.tolist()), tuple(v.tolist()), tuple(q.tolist()),
-                        tuple(w.tolist()), health, sigma, age)
+        return Estimate(t, p, v, q, w, health, sigma, age)
 
     # -- internals ---------------------------------------------------------------------
     def _count(self, verdict: str) -> str:
@@ -269,20 +270,29 @@ class Estimator:
         for a, b in zip(cuts[:-1], cuts[1:]):
             yield b - a, self._thrust_at(a)
 
-    def _step_nominal(self, p, v, q, w, f: float, dt: float):
-        """One constant-thrust step of the nominal state; returns the new q (and R used)."""
-        R = quat_to_matrix(q)
-        a = np.array([0.0, 0.0, self.params.g]) - (f / self.params.mass) * R[:, 2]
+    def _step(self, p, v, q, w, f: float, dt: float) -> tuple:
+        """One constant-thrust step of the nominal state, on plain float tuples (the
+        per-tick prediction; numpy's per-call cost would dominate on 3-vectors)."""
+        qw, qx, qy, qz = q
+        k = f / self.params.mass
+        a0, a1 = -k * 2 * (qx * qz + qw * qy), -k * 2 * (qy * qz - qw * qx)
+        a2 = self.params.g - k * (1 - 2 * (qx * qx + qy * qy))
         if self.on_ground:
-            a = np.array([0.0, 0.0, min(a[2], 0.0)])  # normal force and friction
-        p += v * dt + 0.5 * a * dt * dt
-        v += a * dt
-        return quat_multiply(q, axis_angle_to_quat(w * dt)), R
-
-    def _propagate_nominal(self, p, v, q, w, t0: float, t1: float) -> None:
-        for dt, f in self._segments(t0, t1):
-            if dt > 0:
-                q[:], _ = self._step_nominal(p, v, q, w, f, dt)
+            a0, a1, a2 = 0.0, 0.0, min(a2, 0.0)  # normal force and friction
+        h = 0.5 * dt * dt
+        p = (p[0] + v[0] * dt + a0 * h, p[1] + v[1] * dt + a1 * h, p[2] + v[2] * dt + a2 * h)
+        v = (v[0] + a0 * dt, v[1] + a1 * dt, v[2] + a2 * dt)
+        # q (x) exp(w dt / 2), renormalised.
+        rx, ry, rz = w[0] * dt, w[1] * dt, w[2] * dt
+        ang = math.sqrt(rx * rx + ry * ry + rz * rz)
+        c, sn = (math.cos(ang / 2), math.sin(ang / 2) / ang) if ang > 1e-12 else (1.0, 0.5)
+        dw, dx, dy, dz = c, rx * sn, ry * sn, rz * sn
+        nw = qw * dw - qx * dx - qy * dy - qz * dz
+        nx = qw * dx + qx * dw + qy * dz - qz * dy
+        ny = qw * dy - qx * dz + qy * dw + qz * dx
+        nz = qw * dz + qx * dy - qy * dx + qz * dw
+        n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        return p, v, (nw / n, nx / n, ny / n, nz / n)
 
     def _predict_to(self, t: float) -> None:
         """Advance the filter (nominal and covariance) to time t."""
@@ -291,7 +301,10 @@ class Estimator:
         for dt, f in self._segments(self.t, t):
             if dt <= 0:
                 continue
-            q_new, R = self._step_nominal(kf.p, kf.v, kf.q, kf.w, f, dt)
+            R = quat_to_matrix(kf.q)
+            p, v, q_new = self._step(tuple(kf.p.tolist()), tuple(kf.v.tolist()),
+                                     tuple(kf.q.tolist()), tuple(kf.w.tolist()), f, dt)
+            kf.p[:], kf.v[:] = p, v
             F = _I12.copy()
             F[0:3, 3:6] = _I3 * dt
             F[3:6, 6:9] = (f / pz.mass) * R @ _HAT_E3 * dt
@@ -305,7 +318,7 @@ class Estimator:
             kf.F, kf.Q = F, Q
             kf.x[:] = 0.0
             kf.predict()  # P = F P F^T + Q (the error state stays zero)
-            kf.q = q_new
+            kf.q = np.array(q_new)
         self.t = max(self.t, t)
         while len(self._thrust_log) > 1 and self._thrust_log[1][0] <= self.t:
             self.thrust_n = self._thrust_log.popleft()[1]

@@ -30,11 +30,17 @@ _ZERO = (0.0, 0.0, 0.0)
 _DRIFT_STEP = 1e-3  # s: small against the field's time scales, large against rounding
 
 
-def reference_from_flat(position, flow: tuple, yaw: tuple, mass: float, inertia, g: float) -> Reference:
+def reference_from_flat(position, flow: tuple, yaw: tuple, mass: float, inertia, g: float,
+                        drift: tuple | None = None) -> Reference:
     """Reference from a position, the 12-tuple (v, a, jerk, snap) and (psi, psi', psi'')."""
     _, q, _, w, wd, thrust, _ = endogenous_point(flow, yaw, mass, inertia, g)
     return Reference(tuple(position), flow[0:3], flow[3:6], flow[6:9], flow[9:12],
-                     yaw[0], yaw[1], yaw[2], q, w, wd, thrust)
+                     yaw[0], yaw[1], yaw[2], q, w, wd, thrust, drift)
+
+
+def _finite(values) -> bool:
+    # A sum is NaN/inf if any term is (or if it overflows: as unusable), in one pass.
+    return math.isfinite(math.fsum(values))
 
 
 def hold_reference(position, yaw: float, mass: float, inertia, g: float) -> Reference:
@@ -122,29 +128,30 @@ class FieldGuidance:
             p = self.point
         else:
             p = est.position
-        flow = self.flow(float(p[0]), float(p[1]), float(p[2]))
-        if not all(math.isfinite(v) for v in flow):
+        p = (float(p[0]), float(p[1]), float(p[2]))
+        flow = self.flow(*p)
+        if not _finite(flow):
             return None
         yaw = self._yaw(flow)
-        ref = reference_from_flat(tuple(float(c) for c in p), flow, yaw, self.mass,
-                                  self.inertia, self.g)
         if self.virtual:
+            ref = reference_from_flat(p, flow, yaw, self.mass, self.inertia, self.g)
             self._advance(flow, est, dt)
             return ref
-        return dataclasses.replace(ref, drift=self._drift(p, flow, est.velocity))
+        return reference_from_flat(p, flow, yaw, self.mass, self.inertia, self.g,
+                                   self._drift(p, flow, est.velocity))
 
     def _drift(self, p, flow: tuple, velocity) -> tuple | None:
         """(e_v, DV e_v, DA e_v): the reference evaluated at the estimate moves with the
         vehicle, so where the vehicle is off the flow (e_v = v - V) its velocity and
         acceleration change at these extra rates; a directional difference over
         _DRIFT_STEP s of that motion gives them (the flow does not carry the Jacobian)."""
-        ev = np.subtract(velocity, flow[0:3])
-        q = np.asarray(p, dtype=float) + _DRIFT_STEP * ev
-        f2 = self.flow(float(q[0]), float(q[1]), float(q[2]))
-        if not all(math.isfinite(v) for v in f2):
+        ev = (velocity[0] - flow[0], velocity[1] - flow[1], velocity[2] - flow[2])
+        h = _DRIFT_STEP
+        f2 = self.flow(p[0] + h * ev[0], p[1] + h * ev[1], p[2] + h * ev[2])
+        if not _finite(f2):
             return None
-        d = (np.subtract(f2[0:6], flow[0:6])) / _DRIFT_STEP
-        return (tuple(ev.tolist()), tuple(d[0:3].tolist()), tuple(d[3:6].tolist()))
+        d = [(f2[i] - flow[i]) / h for i in range(6)]
+        return (ev, tuple(d[0:3]), tuple(d[3:6]))
 
     def _yaw(self, flow: tuple) -> tuple:
         if self.yaw.kind == "fixed":

@@ -8,7 +8,6 @@ from the plant's truth -- never from the companion's own estimate.
 """
 from __future__ import annotations
 
-import math
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -17,7 +16,7 @@ import numpy as np
 from companion.autopilot import flavour
 from companion.config import Config
 from companion.core import FlightCore
-from companion.values import FlightMode, MocapPose, VehicleTelemetry
+from companion.values import MocapPose, VehicleTelemetry
 from fields.field import Field
 from fields.rotation import axis_angle_to_quat, quat_multiply
 from sitl_plant.values import AttitudeTarget, Command, ExternalPose, LandedState, PoseSource

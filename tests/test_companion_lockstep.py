@@ -4,7 +4,6 @@ Every figure is computed from the plant's ground truth. Bounds: the goals of the
 companion (radial and altitude RMS <= 1 cm on the paper's limit cycle at 1.4 m/s with
 1 mm mocap noise at 120 Hz, 5 ms latency, 30 ms motor lag); measured about 3 mm.
 """
-import dataclasses
 
 import numpy as np
 import pytest
