@@ -88,7 +88,7 @@ _Z3 = (0.0, 0.0, 0.0)
 def _rows(q) -> tuple:
     """Rows of R (body-to-NED) from [w, x, y, z], plain floats (fields.rotation's
     formula; checked against it in the tests)."""
-    w, x, y, z = (float(c) for c in q)
+    w, x, y, z = q
     return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
             (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
             (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
@@ -200,8 +200,8 @@ class SE3Controller:
             w_cmd = tuple(_dot(M[i], w_d) - kr[i] * e_R[i] for i in range(3))
         else:
             w_cmd = tuple(w_d)
-        lim = self._rate_max3
-        w_sat = tuple(min(max(w_cmd[i], -lim[i]), lim[i]) for i in range(3))
+        (l0, l1, l2), (c0, c1, c2) = self._rate_max3, w_cmd
+        w_sat = (min(max(c0, -l0), l0), min(max(c1, -l1), l1), min(max(c2, -l2), l2))
         saturated |= w_sat != w_cmd
         sp = Setpoint(q=tuple(q_d), body_rates=w_sat, thrust=float(u_sat),
                       thrust_n=self.thrust.force(u_sat, weight, hover), form=self.form,
@@ -259,8 +259,10 @@ class SE3Controller:
         c = _cross(n, nd)
         w_world = (c[0] + s_n * n[0], c[1] + s_n * n[1], c[2] + s_n * n[2])
         # R_d^T w_world: columns of R_d dotted with it.
-        return tuple(R_d[0][i] * w_world[0] + R_d[1][i] * w_world[1] + R_d[2][i] * w_world[2]
-                     for i in range(3))
+        r0, r1, r2 = R_d
+        x, y, z = w_world
+        return (r0[0] * x + r1[0] * y + r2[0] * z, r0[1] * x + r1[1] * y + r2[1] * z,
+                r0[2] * x + r1[2] * y + r2[2] * z)
 
     def _saturate(self, F: np.ndarray, weight: float, hover: float) -> tuple[np.ndarray, bool]:
         """Clamp F: vertical component into the thrust range first, then the horizontal
