@@ -195,10 +195,10 @@ class Estimator:
         fused just before the first pose later than them, or once they are older than
         ``rate_hold`` (a mocap dropout must not starve the filter of them)."""
         w = np.asarray(rates, dtype=float)
-        if self.kf is None or not np.all(np.isfinite(w)) or t < self.t:
+        if self.kf is None or not np.all(np.isfinite(w)) or t <= self.t:
             return False
-        if self._rates and t < self._rates[-1][0]:
-            return False  # out of order
+        if self._rates and t <= self._rates[-1][0]:
+            return False  # out of order, or the sample already queued
         self._rates.append((t, w))
         self._fuse_rates_until(t - self.params.rate_hold)
         return True

@@ -63,23 +63,29 @@ def _f(x: float) -> str:
     return repr(float(x))  # shortest text that reads back to the same double
 
 
+def _fs(values) -> list[str]:
+    # repr(float(x)) for each, with no Python-level call per value (the control loop
+    # formats ~50 numbers a tick).
+    return list(map(repr, map(float, values)))
+
+
 def _row(tick: TickLog, extra: Sequence[str]) -> str:
     e = tick.estimate
     cells = [_f(tick.t), tick.mode.value, str(int(tick.field_version)),
-             *map(_f, e.position), *map(_f, e.velocity), *map(_f, e.q), *map(_f, e.body_rates),
+             *_fs(e.position + e.velocity + e.q + e.body_rates),
              e.health.value, _f(e.position_sigma), _f(e.age)]
     r = tick.reference
     if r is None:
         cells += [""] * _N_REF
     else:
-        cells += [*map(_f, r.position), *map(_f, r.velocity), *map(_f, r.acceleration),
-                  _f(r.yaw), *map(_f, r.q), *map(_f, r.body_rates), _f(r.thrust)]
+        cells += _fs((*r.position, *r.velocity, *r.acceleration, r.yaw, *r.q, *r.body_rates,
+                      r.thrust))
     s = tick.setpoint
     if s is None:
         cells += [""] * _N_SP
     else:
-        cells += [*map(_f, s.q), *map(_f, s.body_rates), _f(s.thrust), _f(s.thrust_n),
-                  s.form.value, "1" if s.saturated else "0"]
+        cells += _fs((*s.q, *s.body_rates, s.thrust, s.thrust_n))
+        cells += [s.form.value, "1" if s.saturated else "0"]
     for key in extra:
         v = tick.extra.get(key)
         cells.append("" if v is None else _f(v))

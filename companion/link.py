@@ -28,6 +28,7 @@ clock, the same clock that stamps forwarded mocap poses, so PX4's timesync can m
 from __future__ import annotations
 
 import asyncio
+import copy
 import dataclasses
 import hashlib
 import logging
@@ -388,7 +389,11 @@ class MavlinkLink:
         """Latest telemetry, heartbeat_age (s) from the clock now."""
         if self._last_heartbeat is None:
             return self._tel
-        return dataclasses.replace(self._tel, heartbeat_age=self._clock() - self._last_heartbeat)
+        # Read every control tick: a shallow copy with one field set costs ~1 us where
+        # dataclasses.replace costs ~20 (it re-runs __init__ through introspection).
+        tel = copy.copy(self._tel)
+        object.__setattr__(tel, "heartbeat_age", self._clock() - self._last_heartbeat)
+        return tel
 
     @property
     def autopilot(self) -> int | None:
