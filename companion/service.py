@@ -271,10 +271,14 @@ class CompanionService:
         next_tick = self.clock()
         next_fwd = next_tick
         last_start = None
+        spin = self.cfg.control.spin_ms * 1e-3
         while not stop.is_set() and (until is None or not until()):
             now = self.clock()
             if now < next_tick:
-                await asyncio.sleep(next_tick - now)
+                # The selector sleeps in whole milliseconds (rounded up): sleep to within
+                # `spin` of the deadline, then run the loop without blocking (I/O still
+                # served) until it is due.
+                await asyncio.sleep(next_tick - now - spin if next_tick - now > spin else 0)
                 continue
             start = self.clock()
             if last_start is not None:
