@@ -209,3 +209,20 @@ def test_field_switch_is_bumpless_against_an_instant_switch():
     late = r.t > r.t[-1] - 1.0
     rad = np.hypot(r.position[late, 0] - 1.2, r.position[late, 1] - 1.2)
     assert np.all(np.abs(rad - 1.4) < 0.2)
+
+
+def test_px4_attitude_form_against_rate_form():
+    """PX4 takes quaternion + thrust (no roll/pitch rate feed-forward) or body rates +
+    thrust; the rate form closes the attitude loop here with the flatness body rates.
+    Both must meet the goal on the limit cycle; the figures are the comparison."""
+    out = {}
+    for form in ("attitude", "rates"):
+        sim = LockstepSim(config_from_dict({"control": {"form": form}}), LC,
+                          start=(0.5, 0.0, 0.0), seed=2)
+        r = sim.run(25.0)
+        w = after_follow(r, 10.0)
+        out[form] = float(np.sqrt(np.mean(radial(r)[w] ** 2)))
+        assert not any(t.failsafe for t in r.transitions)
+    print(f"PX4 attitude form radial RMS {out['attitude'] * 1e3:.2f} mm, "
+          f"rate form {out['rates'] * 1e3:.2f} mm")
+    assert out["attitude"] <= 0.01 and out["rates"] <= 0.01
