@@ -40,7 +40,7 @@ from fields.flatness import YawMode
 from fields.spec import MAX_TERMS
 
 __all__ = ["MessageError", "FieldRequest", "Certified", "FieldUpdate", "FieldDecision",
-           "ActiveField", "VehicleState", "VehicleEvent", "CommandReply", "Neighbour",
+           "ActiveField", "VehicleState", "VehicleEvent", "PoseMessage", "CommandReply", "Neighbour",
            "COMMANDS", "MAX_FIELD_BYTES", "validate_field_update", "neighbour_field",
            "VehicleBridge", "key"]
 
@@ -328,6 +328,36 @@ class VehicleState:
                                 _num(d["stamp"], "state.stamp"))
         except KeyError as exc:
             raise MessageError(f"state.{exc.args[0]}: required") from None
+
+
+@dataclass(frozen=True)
+class PoseMessage:
+    """A motion-capture pose published on ``flatfield/V/pose`` (a mocap bridge on the
+    ground, when NatNet cannot reach the vehicle): position NED (m), q body-to-NED
+    [w, x, y, z], the mocap frame number, and whether the body is tracked. No clock is
+    carried: the vehicle stamps it on arrival minus its configured latency, as for
+    NatNet."""
+
+    position: Vec3
+    q: Quat
+    seq: int
+    tracking_valid: bool = True
+
+    def encode(self) -> bytes:
+        return _dumps({"position": list(self.position), "q": list(self.q), "seq": self.seq,
+                       "tracking_valid": self.tracking_valid})
+
+    @staticmethod
+    def decode(payload: bytes) -> PoseMessage:
+        d = _obj(_loads(payload, "pose"), "pose")
+        seq = d.get("seq")
+        if isinstance(seq, bool) or not isinstance(seq, int):
+            raise MessageError("pose.seq: must be an integer")
+        valid = d.get("tracking_valid", True)
+        if not isinstance(valid, bool):
+            raise MessageError("pose.tracking_valid: must be true or false")
+        return PoseMessage(_vec(d.get("position"), "pose.position"),
+                           _vec(d.get("q"), "pose.q", 4), seq, valid)
 
 
 @dataclass(frozen=True)

@@ -175,8 +175,12 @@ class CompanionService:
             from companion.mocap import NatNetReceiver
 
             self.mocap = NatNetReceiver(self.cfg.mocap, self._on_pose, clock=self.clock)
-            await self.mocap.start()
-        # mocap.source = "zenoh": poses arrive through the bridge (see _open_bridge).
+        else:
+            from companion.zenoh_pose import ZenohPoseReceiver
+
+            self.mocap = ZenohPoseReceiver(self.cfg.zenoh, self.cfg.mocap, self.cfg.vehicle.id,
+                                           self._on_pose, clock=self.clock)
+        await self.mocap.start()
 
     async def _open_bridge(self) -> None:
         import functools
@@ -434,6 +438,7 @@ class CompanionService:
                                      mode=self.core.supervisor.mode.value,
                                      poses=dict(self.core.estimator.counts),
                                      link=dataclasses.asdict(self.link.stats) if self.link else None,
-                                     mocap=dataclasses.asdict(self.mocap.counters) if self.mocap else None,
+                                     mocap=(dataclasses.asdict(self.mocap.counters)
+                                            if hasattr(self.mocap, "counters") else None),
                                      overruns=self.stats.overruns)
             self.flightlog.close()
