@@ -467,7 +467,7 @@ def validate_field_update(payload: bytes, limits: Limits, default_region: Box,
 
 def neighbour_field(spec: dict, neighbours: Iterable[Neighbour], radius: float, *,
                     amplitude: float = 1.0, position: Vec3 | None = None,
-                    quantum: float = 0.05, planar: bool = True) -> dict:
+                    quantum: float = 0.05, planar: bool = True, swirl: float = 1.0) -> dict:
     """``spec`` plus a repeller around each neighbour (fields "sum" of "repeller" terms).
 
     Each repeller pushes away at ``amplitude`` (m/s) times exp(-r^2 / 2 radius^2): 0.61 of
@@ -477,6 +477,12 @@ def neighbour_field(spec: dict, neighbours: Iterable[Neighbour], radius: float, 
     left out, and at most the nearest that fit in a sum are kept. Positions are rounded
     to ``quantum`` m so that a hovering neighbour yields the same spec tick after tick
     (compiled code is cached per spec).
+
+    ``swirl`` adds, with the same Gaussian profile, a flow around each neighbour turning
+    positively about NED z (clockwise seen from above, north up and east right) of ``swirl x amplitude``: pure repulsion is symmetric, and
+    two vehicles whose paths cross head-on or through one point meet at its saddle (in
+    lockstep they closed to 3.5 cm); with every vehicle turning the same way they pass
+    each other as in a roundabout.
 
     Neighbours are treated as quasi-static: the field ignores their velocity, so the flow
     derivatives (and the feed-forward) miss the terms from their motion; feedback absorbs
@@ -494,11 +500,23 @@ def neighbour_field(spec: dict, neighbours: Iterable[Neighbour], radius: float, 
     if not near:
         return spec
     q = quantum if quantum > 0 else None
-    terms = [{"type": "repeller",
-              "at": [round(c / q) * q if q else c for c in n.position],
-              "amplitude": amplitude, "sigma": radius, "min_distance": 0.5 * radius,
-              "planar": planar} for n in near]
+    terms = []
+    for n in near:
+        at = [round(c / q) * q if q else c for c in n.position]
+        terms.append({"type": "repeller", "at": at, "amplitude": amplitude, "sigma": radius,
+                      "min_distance": 0.5 * radius, "planar": planar})
+        if swirl:
+            terms.append(_swirl(at, swirl * amplitude, radius))
     return {"type": "sum", "terms": base + terms}
+
+
+def _swirl(at, speed: float, sigma: float) -> dict:
+    """Flow around ``at`` in x-y turning positively about NED z (north -> east: clockwise
+    seen from above), of speed ``speed`` exp(-r^2 / 2 sigma^2)."""
+    dx, dy = f"(x - ({at[0]!r}))", f"(y - ({at[1]!r}))"
+    r2 = f"({dx}^2 + {dy}^2)"
+    g = f"{speed!r} * exp(-{r2} / {2 * sigma * sigma!r}) / sqrt({r2})"
+    return {"type": "expression", "vx": f"-{g} * {dy}", "vy": f"{g} * {dx}", "vz": "0"}
 
 
 # --------------------------------------------------------------------------------- bridge

@@ -144,7 +144,7 @@ class FieldConfig:
 @dataclass(frozen=True)
 class ZenohConfig:
     enabled: bool = opt(True, "", "join the zenoh network (field updates, state, commands)")
-    mode: str = opt("peer", "", "zenoh session mode", choices=("peer", "client"))
+    mode: str = opt("peer", "", "zenoh session mode: client behind a fleet router (peers do not reach each other through it), peer otherwise", choices=("peer", "client"))
     connect: str = opt("", "", "comma-separated zenoh endpoints to connect to, e.g. tcp/10.0.0.1:7447")
     listen: str = opt("", "", "comma-separated zenoh endpoints to listen on ('' = none)")
     scouting: bool = opt(False, "", "multicast scouting (off: only the configured endpoints)")
@@ -153,6 +153,7 @@ class ZenohConfig:
     tls_root_ca: str = opt("", "", "TLS root CA certificate file for tls/ endpoints")
     state_hz: float = opt(20.0, "Hz", "flatfield/<id>/state publication rate", gt=0, le=200)
     neighbour_radius: float = opt(0.0, "m", "repel neighbouring vehicles within this radius (0 = off)", ge=0)
+    neighbour_amplitude: float = opt(2.0, "m/s", "peak push away from (and around) a neighbour", gt=0, le=5)
     neighbour_timeout: float = opt(1.0, "s", "forget a neighbour not heard from for this long", gt=0)
 
 

@@ -121,17 +121,19 @@ class FlightCore:
             self.want_flight = True
         return self.supervisor.request(t, name)
 
-    def set_field(self, field_: Field, version: int) -> None:
+    def set_field(self, field_: Field, version: int, blend: float | None = None) -> None:
         """Take a new (validated, certified) field; called between ticks. While following,
-        the reference blends from the old field to the new over flight.blend_time."""
+        the reference blends from the old field to the new over ``blend`` s (default
+        flight.blend_time)."""
         old = self.guidance if self.supervisor.mode is FlightMode.FOLLOW else None
         self.field = field_
         self.field_version = version
         if old is not None:
             t = self.last_t or 0.0
             self._start_follow(self.estimator.estimate(t))
-            if self.cfg.flight.blend_time > 0:
-                self._blend = (old, t)
+            T = self.cfg.flight.blend_time if blend is None else blend
+            if T > 0:
+                self._blend = (old, t, T)
 
     # -- the tick ----------------------------------------------------------------------
     def tick(self, t: float) -> TickOutput:
@@ -262,8 +264,7 @@ class FlightCore:
         ref = self.guidance.reference(est, dt)
         if self._blend is None:
             return ref
-        old, t0 = self._blend
-        T = self.cfg.flight.blend_time
+        old, t0, T = self._blend
         ref_old = old.reference(est, dt) if t - t0 < T else None
         if ref is None or ref_old is None:
             self._blend = None  # blend over, or the old field undefined here: the new one

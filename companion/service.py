@@ -45,6 +45,7 @@ __all__ = ["CompanionService", "ServiceError", "LoopStats", "load_field", "certi
 log = logging.getLogger("flatfield.companion")
 
 EX_CONFIG = 78  # sysexits: a configuration (or vehicle set-up) the service cannot fly with
+NEIGHBOUR_PERIOD = 0.2  # s: how often the neighbours' repellers are re-composed
 REISSUE = 1.0  # s: an autopilot action still wanted is asked again after this
 STOP_TIMEOUT = 60.0  # s: most an orderly landing may take after SIGTERM
 HEARTBEAT_WAIT = 30.0  # s: for the autopilot's first HEARTBEAT at start
@@ -122,6 +123,10 @@ class CompanionService:
         self._next_state = 0.0
         self._latency_seq: int | None = None
         self._ready = False
+        self._composing = False
+        self._next_neighbours = 0.0
+        self._active_spec: dict | None = None  # as the ground station set it
+        self._effective_spec: dict | None = None  # plus the neighbours' repellers
         self._cert_pool: ProcessPoolExecutor | None = None
         self._inflight: set[str] = set()
         self._issued: dict[str, float] = {}
@@ -142,6 +147,7 @@ class CompanionService:
         self.flightlog = FlightLog(Path(cfg.log.dir), cfg.vehicle.id, cfg.log.keep_flights)
         log.info("flight log in %s", self.flightlog.path)
         self.core = FlightCore(cfg, self.field)
+        self._active_spec = self._effective_spec = self.field.to_spec()
         self.link = MavlinkLink(cfg.link, clock=self.clock, tlog=self.flightlog.tlog)
         self.link.on_imu = self._on_imu
         self.link.on_status_text = self._on_status_text
@@ -214,10 +220,9 @@ class CompanionService:
         def on_command(name: str) -> tuple[bool, str]:  # bridge worker thread
             return asyncio.run_coroutine_threadsafe(self._command_async(name), loop).result(5.0)
 
-        spec = self._initial_spec()
         self.bridge = VehicleBridge(cfg.zenoh, cfg.vehicle.id, validate=validate,
                                     on_command=on_command, on_field=on_field,
-                                    active=ActiveField(1, spec, cfg.flight.yaw))
+                                    active=ActiveField(1, self._active_spec, cfg.flight.yaw))
         await asyncio.to_thread(self.bridge.start)
         log.info("zenoh: flatfield/%s/* (mode %s)", cfg.vehicle.id, cfg.zenoh.mode)
 
@@ -225,12 +230,6 @@ class CompanionService:
         self.field_rejections += 1
         log.warning("field update rejected: %s", reason)
         self.flightlog.event(self.clock(), "field_rejected", reason)
-
-    def _initial_spec(self) -> dict | None:
-        try:
-            return self.field.to_spec()
-        except Exception:  # noqa: BLE001 - only for show; the field itself is valid
-            return None
 
     async def _command_async(self, name: str) -> tuple[bool, str]:
         return self.command(name)
@@ -293,6 +292,8 @@ class CompanionService:
                 next_tick = start  # late: do not burst to catch up
             next_tick += period
             self._tick(start)
+            if self._neighbours_due(start):
+                self._spawn(self._refresh_neighbours())
             if start >= next_fwd:
                 self._forward_pose()
                 next_fwd = max(next_fwd + fwd_period, start)
@@ -308,6 +309,7 @@ class CompanionService:
                 core.yaw = YawMode(up.yaw, self.cfg.flight.yaw_fixed)
             core.set_field(up.field, up.version)
             self.field_version = up.version
+            self._active_spec = self._effective_spec = up.spec
             self.flightlog.event(t, "field", f"field v{up.version} active", version=up.version,
                                  spec=up.spec, certified=up.certified.to_dict())
             log.info("field v%d active (%s)", up.version, up.certified.summary())
@@ -347,6 +349,45 @@ class CompanionService:
             self._transition(tr)
         if self.notifier is not None:
             self.notifier.watchdog()
+
+    def _neighbours_due(self, t: float) -> bool:
+        if (self.bridge is None or self.cfg.zenoh.neighbour_radius <= 0 or self._composing
+                or t < self._next_neighbours):
+            return False
+        self._next_neighbours = t + NEIGHBOUR_PERIOD
+        return True
+
+    async def _refresh_neighbours(self) -> None:
+        """Fleet awareness: the active field plus a repeller around each neighbour heard
+        on zenoh (companion.bridge.neighbour_field), re-composed at NEIGHBOUR_PERIOD and
+        handed over like a field update (blended), when it changed. Built and compiled
+        in a thread; the active field's version stays what the ground station set."""
+        from companion.bridge import neighbour_field
+        import fields
+
+        self._composing = True
+        try:
+            est = self.core.estimator.estimate(self.clock())
+            z = self.cfg.zenoh
+            spec = neighbour_field(self._active_spec, self.bridge.neighbours(), z.neighbour_radius,
+                                   amplitude=z.neighbour_amplitude, position=est.position)
+            if spec == self._effective_spec:
+                return
+
+            def build():
+                f = fields.from_spec(spec)
+                f.evaluator(4)  # compile here, not on the control loop
+                return f
+
+            field_ = await asyncio.to_thread(build)
+            self.core.set_field(field_, self.field_version, blend=NEIGHBOUR_PERIOD)
+            self._effective_spec = spec
+            log.info("neighbours: field re-composed with %d neighbour(s) within %.1f m",
+                     sum(t.get("type") == "repeller" for t in spec.get("terms", ()))
+                     - sum(t.get("type") == "repeller" for t in self._active_spec.get("terms", ())),
+                     4 * self.cfg.zenoh.neighbour_radius)
+        finally:
+            self._composing = False
 
     def _forward_pose(self) -> None:
         pose = self._last_pose

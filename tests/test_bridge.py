@@ -242,7 +242,7 @@ def test_neighbour_field_repels_and_stays_a_valid_spec():
     near = Neighbour("uav2", (1.02, 0.0, -1.0), (0.0, 0.0, 0.0), 0.1)
     far = Neighbour("uav3", (30.0, 0.0, -1.0), (0.0, 0.0, 0.0), 0.1)
     spec = neighbour_field(base, [near, far], radius=0.5, position=(0.0, 0.0, -1.0))
-    assert [t["type"] for t in spec["terms"]] == ["uniform", "repeller"]
+    assert [t["type"] for t in spec["terms"]] == ["uniform", "repeller", "expression"]
     assert spec["terms"][1]["at"] == [1.0, 0.0, -1.0]  # rounded to 5 cm
     f = from_spec(spec)
     # Just short of the neighbour, the field is slowed along the approach; beside it,
@@ -250,9 +250,17 @@ def test_neighbour_field_repels_and_stays_a_valid_spec():
     v_front = f.flow(np.array([0.5, 0.0, -1.0]), order=1)[0]
     v_side = f.flow(np.array([1.0, 0.4, -1.0]), order=1)[0]
     assert v_front[0] < 1.0 - 0.3 and v_side[1] > 0.3
+    # The swirl turns every vehicle the same way round a neighbour (clockwise seen from
+    # above, north up and east right: positive about NED z): west of it, pushed north;
+    # north of it, pushed east.
+    v_west = f.flow(np.array([1.0, -0.4, -1.0]), order=1)[0] - np.array([1.0, 0.0, 0.0])
+    v_north = f.flow(np.array([1.4, 0.0, -1.0]), order=1)[0] - np.array([1.0, 0.0, 0.0])
+    assert v_west[0] > 0.1 and v_north[1] > 0.1
+    assert [t["type"] for t in neighbour_field(base, [near], radius=0.5, swirl=0.0)["terms"]] == \
+        ["uniform", "repeller"]
     assert neighbour_field(base, [near], radius=0.0) is base
     # An existing sum is extended, not nested.
-    assert len(neighbour_field(SPEC, [near], radius=0.5)["terms"]) == 3
+    assert len(neighbour_field(SPEC, [near], radius=0.5)["terms"]) == 4
 
 
 # ------------------------------------------------------------ authentication, ACL

@@ -1,0 +1,169 @@
+"""Fleet awareness: vehicles repel (and swirl around) the neighbours they hear on zenoh.
+
+* lockstep: two vehicles whose fields cross through one point, with and without the
+  neighbour terms (companion.bridge.neighbour_field, re-composed every 0.5 s as the
+  service does);
+* real time: one plant process with 3 vehicles, 3 companion processes, a zenoh router
+  process and a ground station on 127.0.0.1; uav1 and uav2 cross, uav3 flies its own
+  field; separation from the plant's truth; `flatfield fleet watch --once` lists all.
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import fields
+from companion.bridge import Neighbour, neighbour_field
+from companion.config import config_from_dict, describe
+from companion.demo import free_port
+from companion.sim import LockstepSim
+from companion.values import FlightMode
+
+RADIUS = 0.6  # m, zenoh.neighbour_radius
+AMPLITUDE = 2.0  # m/s, zenoh.neighbour_amplitude
+
+
+def destination(at) -> dict:
+    return {"type": "sum", "terms": [
+        {"type": "attractor", "at": list(at), "amplitude": 2.5, "sigma": 1.5, "planar": True},
+        {"type": "altitude_hold", "z": -0.5, "gain": 1.5}]}
+
+
+# uav1 starts at (0, 0), uav2 at (0, 1) (the plant's 1 m spacing): straight paths to these
+# destinations cross at about (0.8, 0.5) at the same time.
+CROSSING = (destination((1.6, 1.6, -0.5)), destination((1.6, -0.6, -0.5)))
+
+
+def _lockstep_crossing(radius: float) -> float:
+    sims = [LockstepSim(config_from_dict({}), fields.from_spec(spec), start=start)
+            for spec, start in zip(CROSSING, ((0.0, 0.0, 0.0), (0.0, 1.0, 0.0)))]
+    effective = [None, None]
+    closest = np.inf
+    for _ in range(int(16.0 / 0.5)):
+        for s in sims:
+            s.run(0.5)
+        P = [np.array(s.plant.truth().position) for s in sims]
+        if all(s.core.supervisor.mode is FlightMode.FOLLOW for s in sims):
+            closest = min(closest, float(np.hypot(*(P[0] - P[1])[:2])))
+        for i in (0, 1):
+            spec = neighbour_field(CROSSING[i], [Neighbour("other", tuple(P[1 - i]), (0, 0, 0), 0.0)],
+                                   radius, amplitude=AMPLITUDE, position=tuple(P[i]))
+            if radius > 0 and spec != effective[i]:
+                effective[i] = spec
+                sims[i].core.set_field(fields.from_spec(spec), 1, blend=0.5)
+    return closest
+
+
+def test_lockstep_crossing_keeps_the_separation_only_with_neighbour_terms():
+    without, with_terms = _lockstep_crossing(0.0), _lockstep_crossing(RADIUS)
+    print(f"closest approach: {without:.3f} m without neighbour terms, {with_terms:.3f} m with")
+    assert without < 0.3 and with_terms >= RADIUS
+
+
+def _ports(n: int) -> int:
+    """A base port with n consecutive free UDP ports (the plant uses base + i)."""
+    import socket
+
+    for _ in range(50):
+        base = free_port()
+        try:
+            socks = []
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError("no consecutive free ports")
+
+
+@pytest.mark.timeout(180)
+def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
+    import socket
+
+    mav, local = _ports(3), _ports(3)
+    natnet, data = free_port(), free_port()
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        router_port = s.getsockname()[1]
+    router_ep = f"tcp/127.0.0.1:{router_port}"
+    env = dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1")
+    procs = {}
+
+    def spawn(name, argv):
+        procs[name] = subprocess.Popen(argv, env=env, stdout=open(tmp_path / f"{name}.log", "w"),
+                                       stderr=subprocess.STDOUT)
+
+    specs = list(CROSSING) + [destination((-0.8, 2.6, -0.5))]
+    try:
+        spawn("router", [sys.executable, "-m", "companion", "router", "--listen", router_ep])
+        spawn("plant", [sys.executable, "-m", "sitl_plant", "--vehicles", "3",
+                        "--mavlink", f"udp://127.0.0.1:{mav}?local={local}",
+                        "--natnet", f"127.0.0.1:{natnet}:{data}", "--truth", str(tmp_path / "truth.csv")])
+        time.sleep(1.0)  # the router listening before the vehicles connect
+        for i, spec in enumerate(specs):
+            (tmp_path / f"field{i + 1}.json").write_text(json.dumps(spec))
+            cfg = config_from_dict({
+                "vehicle": {"id": f"uav{i + 1}"},
+                "control": {"rate_hz": 100.0},
+                "link": {"url": f"udpin:127.0.0.1:{mav + i}", "system_id": 1 + i},
+                "mocap": {"command_port": natnet, "data_port": data, "rigid_body": 1 + i},
+                "zenoh": {"mode": "client", "connect": router_ep, "neighbour_radius": RADIUS,
+                          "neighbour_amplitude": AMPLITUDE},
+                "field": {"spec": str(tmp_path / f"field{i + 1}.json"),
+                          "region_min": [-1.5, -1.5, -1.0], "region_max": [2.5, 3.5, -0.2]},
+                "log": {"dir": str(tmp_path / "flights")}})
+            (tmp_path / f"uav{i + 1}.toml").write_text(describe(cfg))
+            spawn(f"uav{i + 1}", [sys.executable, "-m", "companion", "companion", "--config",
+                                  str(tmp_path / f"uav{i + 1}.toml")])
+        time.sleep(24.0)
+        for name, p in procs.items():
+            assert p.poll() is None, f"{name} stopped: " + (tmp_path / f"{name}.log").read_text()[-1500:]
+        watch = subprocess.run([sys.executable, "-m", "companion", "fleet", "watch", "--once",
+                                "--connect", router_ep], capture_output=True, text=True, timeout=30)
+        print(watch.stdout)
+        for i in (1, 2, 3):
+            assert f"uav{i}" in watch.stdout
+        assert watch.stdout.count("follow") >= 3
+    finally:
+        for name in ("uav1", "uav2", "uav3"):
+            if name in procs and procs[name].poll() is None:
+                procs[name].send_signal(signal.SIGTERM)
+        for name in ("uav1", "uav2", "uav3"):
+            if name in procs:
+                try:
+                    procs[name].wait(40)
+                except subprocess.TimeoutExpired:
+                    procs[name].kill()
+        for name in ("plant", "router"):
+            if name in procs:
+                procs[name].send_signal(signal.SIGTERM)
+                try:
+                    procs[name].wait(10)
+                except subprocess.TimeoutExpired:
+                    procs[name].kill()
+    from companion.demo import read_truth
+
+    tr = [read_truth(tmp_path / "truth.csv", sysid) for sysid in (1, 2, 3)]
+    n = min(len(t.t) for t in tr)
+    P = [t.position[:n] for t in tr]
+    airborne = ~tr[0].landed[:n] & ~tr[1].landed[:n]
+    d12 = np.hypot(P[0][:, 0] - P[1][:, 0], P[0][:, 1] - P[1][:, 1])
+    closest = float(d12[airborne].min())
+    print(f"uav1-uav2 closest approach airborne: {closest:.3f} m (radius {RADIUS} m)")
+    assert closest >= RADIUS
+    # Each reached (near) its own destination before the stop.
+    for k, dest in enumerate(((1.6, 1.6), (1.6, -0.6), (-0.8, 2.6))):
+        i = np.nonzero(~tr[k].landed[:n])[0][-1]  # last airborne sample
+        assert np.hypot(P[k][i, 0] - dest[0], P[k][i, 1] - dest[1]) < 0.35, (k, P[k][i])
