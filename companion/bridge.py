@@ -478,11 +478,11 @@ def neighbour_field(spec: dict, neighbours: Iterable[Neighbour], radius: float, 
     to ``quantum`` m so that a hovering neighbour yields the same spec tick after tick
     (compiled code is cached per spec).
 
-    ``swirl`` adds, with the same Gaussian profile, a flow around each neighbour turning
-    positively about NED z (clockwise seen from above, north up and east right) of ``swirl x amplitude``: pure repulsion is symmetric, and
-    two vehicles whose paths cross head-on or through one point meet at its saddle (in
-    lockstep they closed to 3.5 cm); with every vehicle turning the same way they pass
-    each other as in a roundabout.
+    ``swirl`` adds, with the same Gaussian profile, a flow of ``swirl x amplitude``
+    around each neighbour, turning positively about NED z (clockwise seen from above,
+    north up, east right): pure repulsion is symmetric, and two vehicles whose paths
+    cross through one point meet at its saddle (in lockstep they closed to 3.5 cm); with
+    every vehicle turning the same way they pass each other as in a roundabout.
 
     Neighbours are treated as quasi-static: the field ignores their velocity, so the flow
     derivatives (and the feed-forward) miss the terms from their motion; feedback absorbs
