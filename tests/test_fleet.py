@@ -67,6 +67,58 @@ def test_lockstep_crossing_keeps_the_separation_only_with_neighbour_terms():
     assert without < 0.3 and with_terms >= RADIUS
 
 
+HOSTILE = {
+    "malformed JSON": b'{"spec": {"type": "uniform", "velocity": [1, 0',
+    "NaN": b'{"spec": {"type": "uniform", "velocity": [NaN, 0, 0]}}',
+    "huge": b'{"spec": {"type": "uniform", "velocity": [0, 0, 0]}, "pad": "' + b"x" * 200_000 + b'"}',
+    "infeasible": json.dumps({"spec": {"type": "uniform", "velocity": [9.0, 0.0, 0.0]}}).encode(),
+    "unknown type": b'{"spec": {"type": "vortex", "strength": 1}}',
+    "deep nesting": json.dumps({"spec": json.loads(
+        '{"type": "scale", "factor": 1, "field": ' * 60 + '{"type": "uniform", "velocity": [0, 0, 0]}'
+        + "}" * 60)}).encode(),
+}
+
+
+def _hostile_and_valid_pushes_to_uav3(router_ep: str) -> None:
+    """While the fleet flies: every hostile update is refused with its reason and the
+    active version stays; then valid updates, timed (round trip, and acceptance to the
+    vehicle's state reporting the new version)."""
+    from companion.bridge import FieldDecision
+    from companion.config import ZenohConfig
+    from companion.ground import GroundStation
+
+    gs = GroundStation(ZenohConfig(mode="client", connect=router_ep))
+    try:
+        for name, payload in HOSTILE.items():
+            replies = list(gs._session.get("flatfield/uav3/field", payload=payload, timeout=10.0))
+            d = FieldDecision.decode(replies[0].ok.payload.to_bytes())
+            print(f"hostile {name}: rejected: {d.reason[:90]}")
+            assert not d.accepted and "keeping field v1" in d.reason, (name, d.reason)
+        assert gs.show_field("uav3").version == 1
+        trips, in_force = [], []
+        states: list = []
+        sub = gs._session.declare_subscriber("flatfield/uav3/state", lambda s: states.append(
+            (time.monotonic(), json.loads(s.payload.to_bytes())["field_version"])))
+        for k in range(6):
+            dest = (-0.8 + 0.1 * (k % 2), 2.6, -0.5)
+            t0 = time.monotonic()
+            d = gs.push_field("uav3", destination(dest))
+            t1 = time.monotonic()
+            assert d.accepted, d.reason
+            trips.append(t1 - t0)
+            while time.monotonic() < t1 + 3.0 and not any(v >= d.version for _, v in states):
+                time.sleep(0.01)
+            t2 = next(t for t, v in states if v >= d.version)
+            in_force.append(t2 - t1)
+        sub.undeclare()
+        print(f"field update round trip: p50 {np.median(trips) * 1e3:.0f} ms, max "
+              f"{max(trips) * 1e3:.0f} ms; acceptance -> in force (seen in state at 20 Hz): "
+              f"p50 {np.median(in_force) * 1e3:.0f} ms, max {max(in_force) * 1e3:.0f} ms")
+        assert max(in_force) < 1.0
+    finally:
+        gs.close()
+
+
 def _ports(n: int) -> int:
     """A base port with n consecutive free UDP ports (the plant uses base + i)."""
     import socket
@@ -127,7 +179,9 @@ def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
             (tmp_path / f"uav{i + 1}.toml").write_text(describe(cfg))
             spawn(f"uav{i + 1}", [sys.executable, "-m", "companion", "companion", "--config",
                                   str(tmp_path / f"uav{i + 1}.toml")])
-        time.sleep(24.0)
+        time.sleep(12.0)
+        _hostile_and_valid_pushes_to_uav3(router_ep)
+        time.sleep(10.0)
         for name, p in procs.items():
             assert p.poll() is None, f"{name} stopped: " + (tmp_path / f"{name}.log").read_text()[-1500:]
         watch = subprocess.run([sys.executable, "-m", "companion", "fleet", "watch", "--once",
