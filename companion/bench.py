@@ -10,6 +10,8 @@
   limit cycle; the figures are the tick periods (jitter against 2 ms), late ticks, and
   the latency from a mocap pose's arrival to the first setpoint sent after it.
   Goal: p99 period jitter <= 1 ms.
+* fleet: N vehicles as real processes on loopback with a zenoh router
+  (companion.loopback): missed control ticks and zenoh state samples lost.
 """
 from __future__ import annotations
 
@@ -130,6 +132,9 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
 
 
 def measure(quick: bool = False, what: str = "tick") -> dict:
+    if what == "fleet":
+        return {"what": "fleet", "quick": quick, "goals": GOALS,
+                **measure_fleet(3 if quick else 10, 10.0 if quick else 20.0)}
     if what == "tick":
         return {"what": "tick", "quick": quick, "goals": GOALS,
                 **measure_tick(5.0 if quick else 30.0)}
@@ -139,6 +144,15 @@ def measure(quick: bool = False, what: str = "tick") -> dict:
 
 def format_table(f: dict) -> str:
     g = f["goals"]
+    if f["what"] == "fleet":
+        return "\n".join([
+            f"fleet on loopback: {f['vehicles']} vehicles at {f['rate_hz']:.0f} Hz, "
+            f"{f['following']} following, measured over {f['window_s']:.0f} s"
+            + (f"; stopped: {', '.join(f['stopped_processes'])}" if f["stopped_processes"] else ""),
+            f"  missed control ticks: mean {f['missed_ticks_mean'] * 100:.1f} %, "
+            f"worst vehicle {f['missed_ticks_max'] * 100:.1f} %",
+            f"  zenoh state samples lost: mean {f['state_loss_mean'] * 100:.2f} %, "
+            f"worst vehicle {f['state_loss_max'] * 100:.2f} %"])
     if f["what"] == "tick":
         return "\n".join([
             "companion control tick" + (" (quick)" if f["quick"] else ""),
@@ -156,3 +170,71 @@ def format_table(f: dict) -> str:
         f"  tick compute: p50 {f['compute_p50_us']:.0f} us, p99 {f['compute_p99_us']:.0f} us",
         f"  mocap arrival -> setpoint sent: p50 {f['pose_to_setpoint_p50_ms']:.2f} ms, "
         f"p99 {f['pose_to_setpoint_p99_ms']:.2f} ms"])
+
+
+def measure_fleet(n: int, seconds: float, rate_hz: float = 100.0) -> dict:
+    """N vehicles on loopback (companion.loopback), each holding its own point in the
+    field (an attractor at its start, in FOLLOW): per companion the control ticks missed
+    against rate_hz (from its flight log), and the zenoh state samples lost on the way to
+    a ground station (gaps in each vehicle's state sequence numbers)."""
+    import tempfile
+    from pathlib import Path
+
+    from companion.bridge import VehicleState
+    from companion.config import ZenohConfig
+    from companion.flightlog import read_flight
+    from companion.loopback import fleet
+    from companion.zenoh_session import open_session, session_config
+
+    def hold(i):
+        return {"type": "sum", "terms": [
+            {"type": "attractor", "at": [0.0, float(i), -0.5], "amplitude": 1.2, "sigma": 0.8,
+             "planar": True}, {"type": "altitude_hold", "z": -0.5, "gain": 1.5}]}
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        region = ((-1.0, -1.0, -1.0), (1.0, float(n), -0.2))
+        with fleet(folder, [hold(i) for i in range(n)], rate_hz=rate_hz, region=region,
+                   physics_hz=500.0) as f:
+            gs = open_session(session_config(ZenohConfig(mode="client", connect=f.router)))
+            seen: dict[str, list] = {}
+
+            def on_state(sample):
+                try:
+                    st = VehicleState.decode(sample.payload.to_bytes())
+                except Exception:  # noqa: BLE001 - counted as lost
+                    return
+                seen.setdefault(st.vehicle_id, []).append((st.seq, st.mode))
+
+            sub = gs.declare_subscriber("flatfield/*/state", on_state)
+            deadline = time.monotonic() + 90.0
+            while time.monotonic() < deadline:  # all following
+                if len(seen) == n and all(v and v[-1][1] == "follow" for v in seen.values()):
+                    break
+                time.sleep(0.5)
+            following = sum(bool(v) and v[-1][1] == "follow" for v in seen.values())
+            mark = {k: len(v) for k, v in seen.items()}
+            t0 = time.monotonic()
+            time.sleep(seconds)
+            window = time.monotonic() - t0
+            sub.undeclare()
+            gs.close()
+            dead = f.dead()
+        lost = []
+        for vid, samples in seen.items():
+            seqs = [s for s, _ in samples[mark.get(vid, 0):]]
+            if len(seqs) > 1:
+                lost.append(1.0 - len(set(seqs)) / (max(seqs) - min(seqs) + 1))
+        missed = []
+        for d in sorted((folder / "flights").glob("uav*")):
+            rec = read_flight(d)
+            w = rec.t[rec.mode == "follow"]
+            if len(w) > 10:
+                expected = (w[-1] - w[0]) * rate_hz
+                missed.append(max(0.0, 1.0 - (len(w) - 1) / expected))
+    return {"vehicles": n, "rate_hz": rate_hz, "window_s": window, "following": following,
+            "stopped_processes": dead,
+            "missed_ticks_mean": float(np.mean(missed)) if missed else float("nan"),
+            "missed_ticks_max": float(np.max(missed)) if missed else float("nan"),
+            "state_loss_mean": float(np.mean(lost)) if lost else float("nan"),
+            "state_loss_max": float(np.max(lost)) if lost else float("nan")}

@@ -289,7 +289,8 @@ class VehicleState:
     """One telemetry sample. ``t``: companion monotonic clock (s); ``stamp``: UNIX time
     of publication (s); position/velocity NED (m, m/s); ``q`` body-to-NED [w, x, y, z];
     ``mode`` a FlightMode value; ``health`` an estimator Health value; ``link_age``: s
-    since the autopilot's last HEARTBEAT (inf: never)."""
+    since the autopilot's last HEARTBEAT (inf: never); ``seq`` counts the vehicle's
+    publications (a receiver tells lost samples from a quiet vehicle by its gaps)."""
 
     vehicle_id: str
     t: float
@@ -301,6 +302,7 @@ class VehicleState:
     health: str = ""
     link_age: float = math.inf
     stamp: float = 0.0
+    seq: int = 0
 
     @property
     def speed(self) -> float:
@@ -310,7 +312,8 @@ class VehicleState:
         return _dumps({"id": self.vehicle_id, "t": self.t, "stamp": self.stamp,
                        "position": list(self.position), "velocity": list(self.velocity),
                        "q": list(self.q), "mode": self.mode, "field_version": self.field_version,
-                       "health": self.health, "link_age": _finite_or_none(self.link_age)})
+                       "health": self.health, "link_age": _finite_or_none(self.link_age),
+                       "seq": self.seq})
 
     @staticmethod
     def decode(payload: bytes) -> VehicleState:
@@ -325,7 +328,8 @@ class VehicleState:
                                 int(_num(d["field_version"], "state.field_version")),
                                 _str(d["health"], "state.health"),
                                 _num(d["link_age"], "state.link_age", inf_ok=True),
-                                _num(d["stamp"], "state.stamp"))
+                                _num(d["stamp"], "state.stamp"),
+                                int(_num(d.get("seq", 0), "state.seq")))
         except KeyError as exc:
             raise MessageError(f"state.{exc.args[0]}: required") from None
 

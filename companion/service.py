@@ -124,6 +124,7 @@ class CompanionService:
         self._latency_seq: int | None = None
         self._ready = False
         self._composing = False
+        self._state_seq = 0
         self._next_neighbours = 0.0
         self._active_spec: dict | None = None  # as the ground station set it
         self._effective_spec: dict | None = None  # plus the neighbours' repellers
@@ -447,9 +448,10 @@ class CompanionService:
         from companion.bridge import VehicleState
 
         e = tick.estimate
+        self._state_seq += 1
         return VehicleState(self.cfg.vehicle.id, tick.t, e.position, e.velocity, e.q,
                             tick.mode.value, tick.field_version, e.health.value,
-                            self.link.telemetry.heartbeat_age)
+                            self.link.telemetry.heartbeat_age, seq=self._state_seq)
 
     def _boot_ms(self, t: float) -> int:
         return int((t - self._boot) * 1000) & 0xFFFFFFFF

@@ -10,8 +10,6 @@
 from __future__ import annotations
 
 import json
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -21,8 +19,8 @@ import pytest
 
 import fields
 from companion.bridge import Neighbour, neighbour_field
-from companion.config import config_from_dict, describe
-from companion.demo import free_port
+from companion.config import config_from_dict
+from companion.loopback import fleet
 from companion.sim import LockstepSim
 from companion.values import FlightMode
 
@@ -119,97 +117,24 @@ def _hostile_and_valid_pushes_to_uav3(router_ep: str) -> None:
         gs.close()
 
 
-def _ports(n: int) -> int:
-    """A base port with n consecutive free UDP ports (the plant uses base + i)."""
-    import socket
-
-    for _ in range(50):
-        base = free_port()
-        try:
-            socks = []
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", base + i))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no consecutive free ports")
-
-
 @pytest.mark.timeout(180)
 def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
-    import socket
-
-    mav, local = _ports(3), _ports(3)
-    natnet, data = free_port(), free_port()
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        router_port = s.getsockname()[1]
-    router_ep = f"tcp/127.0.0.1:{router_port}"
-    env = dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1")
-    procs = {}
-
-    def spawn(name, argv):
-        procs[name] = subprocess.Popen(argv, env=env, stdout=open(tmp_path / f"{name}.log", "w"),
-                                       stderr=subprocess.STDOUT)
-
     specs = list(CROSSING) + [destination((-0.8, 2.6, -0.5))]
-    try:
-        spawn("router", [sys.executable, "-m", "companion", "router", "--listen", router_ep])
-        spawn("plant", [sys.executable, "-m", "sitl_plant", "--vehicles", "3",
-                        "--mavlink", f"udp://127.0.0.1:{mav}?local={local}",
-                        "--natnet", f"127.0.0.1:{natnet}:{data}", "--truth", str(tmp_path / "truth.csv")])
-        time.sleep(1.0)  # the router listening before the vehicles connect
-        for i, spec in enumerate(specs):
-            (tmp_path / f"field{i + 1}.json").write_text(json.dumps(spec))
-            cfg = config_from_dict({
-                "vehicle": {"id": f"uav{i + 1}"},
-                "control": {"rate_hz": 100.0},
-                "link": {"url": f"udpin:127.0.0.1:{mav + i}", "system_id": 1 + i},
-                "mocap": {"command_port": natnet, "data_port": data, "rigid_body": 1 + i},
-                "zenoh": {"mode": "client", "connect": router_ep, "neighbour_radius": RADIUS,
-                          "neighbour_amplitude": AMPLITUDE},
-                "field": {"spec": str(tmp_path / f"field{i + 1}.json"),
-                          "region_min": [-1.5, -1.5, -1.0], "region_max": [2.5, 3.5, -0.2]},
-                "log": {"dir": str(tmp_path / "flights")}})
-            (tmp_path / f"uav{i + 1}.toml").write_text(describe(cfg))
-            spawn(f"uav{i + 1}", [sys.executable, "-m", "companion", "companion", "--config",
-                                  str(tmp_path / f"uav{i + 1}.toml")])
-        time.sleep(12.0)
-        _hostile_and_valid_pushes_to_uav3(router_ep)
+    with fleet(tmp_path, specs, zenoh={"neighbour_radius": RADIUS,
+                                       "neighbour_amplitude": AMPLITUDE}) as f:
+        time.sleep(13.0)
+        _hostile_and_valid_pushes_to_uav3(f.router)
         time.sleep(10.0)
-        for name, p in procs.items():
-            assert p.poll() is None, f"{name} stopped: " + (tmp_path / f"{name}.log").read_text()[-1500:]
+        assert not f.dead(), {n: f.log(n)[-1500:] for n in f.dead()}
         watch = subprocess.run([sys.executable, "-m", "companion", "fleet", "watch", "--once",
-                                "--connect", router_ep], capture_output=True, text=True, timeout=30)
+                                "--connect", f.router], capture_output=True, text=True, timeout=30)
         print(watch.stdout)
         for i in (1, 2, 3):
             assert f"uav{i}" in watch.stdout
         assert watch.stdout.count("follow") >= 3
-    finally:
-        for name in ("uav1", "uav2", "uav3"):
-            if name in procs and procs[name].poll() is None:
-                procs[name].send_signal(signal.SIGTERM)
-        for name in ("uav1", "uav2", "uav3"):
-            if name in procs:
-                try:
-                    procs[name].wait(40)
-                except subprocess.TimeoutExpired:
-                    procs[name].kill()
-        for name in ("plant", "router"):
-            if name in procs:
-                procs[name].send_signal(signal.SIGTERM)
-                try:
-                    procs[name].wait(10)
-                except subprocess.TimeoutExpired:
-                    procs[name].kill()
     from companion.demo import read_truth
 
-    tr = [read_truth(tmp_path / "truth.csv", sysid) for sysid in (1, 2, 3)]
+    tr = [read_truth(f.truth, sysid) for sysid in (1, 2, 3)]
     n = min(len(t.t) for t in tr)
     P = [t.position[:n] for t in tr]
     airborne = ~tr[0].landed[:n] & ~tr[1].landed[:n]

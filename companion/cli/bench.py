@@ -14,6 +14,7 @@ TARGETS = {  # name -> (module, options for its measure())
     "plant": ("sitl_plant.bench", {}),
     "tick": ("companion.bench", {"what": "tick"}),
     "loop": ("companion.bench", {"what": "loop"}),
+    "fleet": ("companion.bench", {"what": "fleet"}),
 }
 
 

@@ -1,0 +1,128 @@
+"""A fleet on loopback: one plant process with N vehicles, N companion processes and a
+zenoh router process, every part as it runs in the field, on 127.0.0.1.
+
+Used by the fleet tests and `flatfield bench fleet`. Vehicle i (from 0) is the plant's
+sysid 1 + i, starting at (0, i, 0) m NED (the plant's 1 m spacing), MAVLink on base
+port + i, mocap rigid body 1 + i; its companion is ``uav{i+1}``, a zenoh client of the
+router.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from companion.config import config_from_dict, describe
+
+__all__ = ["Fleet", "fleet", "consecutive_ports"]
+
+
+def consecutive_ports(n: int) -> int:
+    """A base port with n consecutive free UDP ports on 127.0.0.1 (the plant uses base + i)."""
+    for _ in range(100):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + i))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise RuntimeError(f"no {n} consecutive free UDP ports")
+
+
+@dataclass
+class Fleet:
+    folder: Path
+    router: str  # zenoh endpoint of the router
+    procs: dict = field(default_factory=dict)
+
+    @property
+    def truth(self) -> Path:
+        return self.folder / "truth.csv"
+
+    def log(self, name: str) -> str:
+        return (self.folder / f"{name}.log").read_text()
+
+    def dead(self) -> list[str]:
+        return [n for n, p in self.procs.items() if p.poll() is not None]
+
+
+def _stop(p: subprocess.Popen, timeout: float) -> None:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+    try:
+        p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(5)
+
+
+@contextlib.contextmanager
+def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dict | None = None,
+          region=((-1.5, -1.5, -1.0), (2.5, 3.5, -0.2)), physics_hz: float = 1000.0):
+    """Start the router, the plant (len(specs) vehicles) and one companion per spec
+    (its first field); yields a :class:`Fleet`; stops the companions with SIGTERM (they
+    land), then the plant and the router."""
+    n = len(specs)
+    mav, local = consecutive_ports(n), consecutive_ports(n)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as a, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as b, \
+            socket.socket(socket.AF_INET, socket.SOCK_STREAM) as c:
+        for s in (a, b, c):
+            s.bind(("127.0.0.1", 0))
+        natnet, data, router_port = a.getsockname()[1], b.getsockname()[1], c.getsockname()[1]
+    f = Fleet(folder, f"tcp/127.0.0.1:{router_port}")
+    env = dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1")
+
+    def spawn(name: str, argv: list[str]) -> None:
+        f.procs[name] = subprocess.Popen(argv, env=env, stdout=open(folder / f"{name}.log", "w"),
+                                         stderr=subprocess.STDOUT)
+
+    try:
+        spawn("router", [sys.executable, "-m", "companion", "router", "--listen", f.router])
+        spawn("plant", [sys.executable, "-m", "sitl_plant", "--vehicles", str(n),
+                        "--physics-rate", str(physics_hz),
+                        "--mavlink", f"udp://127.0.0.1:{mav}?local={local}",
+                        "--natnet", f"127.0.0.1:{natnet}:{data}", "--truth", str(f.truth)])
+        time.sleep(1.0)  # the router listening before the vehicles connect
+        for i, spec in enumerate(specs):
+            vid = f"uav{i + 1}"
+            (folder / f"{vid}.json").write_text(json.dumps(spec))
+            cfg = config_from_dict({
+                "vehicle": {"id": vid},
+                "control": {"rate_hz": rate_hz},
+                "link": {"url": f"udpin:127.0.0.1:{mav + i}", "system_id": 1 + i},
+                "mocap": {"command_port": natnet, "data_port": data, "rigid_body": 1 + i},
+                "zenoh": {"mode": "client", "connect": f.router, **(zenoh or {})},
+                "field": {"spec": str(folder / f"{vid}.json"), "region_min": list(region[0]),
+                          "region_max": list(region[1])},
+                "log": {"dir": str(folder / "flights")}})
+            (folder / f"{vid}.toml").write_text(describe(cfg))
+            spawn(vid, [sys.executable, "-m", "companion", "companion", "--config",
+                        str(folder / f"{vid}.toml")])
+        yield f
+    finally:
+        companions = [p for name, p in f.procs.items() if name.startswith("uav")]
+        for p in companions:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in companions:
+            _stop(p, 40.0)
+        for name in ("plant", "router"):
+            if name in f.procs:
+                _stop(f.procs[name], 10.0)
