@@ -116,6 +116,7 @@ class CompanionService:
         self.field_version = 1
         self.field_rejections = 0
         self._pending_fields: deque = deque()
+        self._inbox: deque = deque(maxlen=1000)  # (kind, measurement) awaiting the next tick
         self._tasks: set[asyncio.Task] = set()
         self._last_pose: MocapPose | None = None
         self._forwarded_seq: int | None = None
@@ -236,13 +237,26 @@ class CompanionService:
         return self.command(name)
 
     # -- inputs (called on the loop) ----------------------------------------------------
+    # Measurements are queued as they arrive and fused at the start of the next tick:
+    # a fusion costs a few hundred us, and run in the socket callback it would land on
+    # the tick's deadline as often as not (measured: p99 tick-start jitter 1.2 ms at
+    # 500 Hz that way). Poses are valid at their exposure time, so fusing them a tick
+    # later changes nothing but when the work is done.
     def _on_pose(self, pose: MocapPose) -> None:
-        verdict = self.core.on_pose(pose)
-        if verdict in ("fused", "reset"):
-            self._last_pose = pose
+        self._inbox.append(("pose", pose))
 
     def _on_imu(self, t: float, accel_body) -> None:
-        self.core.on_imu(t, accel_body)
+        self._inbox.append(("imu", (t, accel_body)))
+
+    def _fuse_inbox(self) -> None:
+        core, inbox = self.core, self._inbox
+        while inbox:
+            kind, item = inbox.popleft()
+            if kind == "pose":
+                if core.on_pose(item) in ("fused", "reset"):
+                    self._last_pose = item
+            else:
+                core.on_imu(*item)
 
     def _on_status_text(self, severity: int, text: str) -> None:
         log.info("autopilot: %s", text)
@@ -314,6 +328,7 @@ class CompanionService:
             self.flightlog.event(t, "field", f"field v{up.version} active", version=up.version,
                                  spec=up.spec, certified=up.certified.to_dict())
             log.info("field v%d active (%s)", up.version, up.certified.summary())
+        self._fuse_inbox()
         core.on_telemetry(self.link.telemetry)
         out = core.tick(t)
         for action in out.actions:
