@@ -1,0 +1,90 @@
+"""Faults injected through the real path (processes, signals, sockets), each with the
+safe behaviour asserted; and bounded fuzzing of configuration input."""
+from __future__ import annotations
+
+import signal
+import sys
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from companion.config import Config, ConfigError, config_from_dict, describe
+from companion.demo import _spawn, _stop, free_port, read_truth
+from companion.flightlog import read_flight
+
+
+@pytest.mark.timeout(180)
+def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
+    """The service is killed (SIGKILL: no clean-up) while following; the autopilot runs
+    its offboard-loss failsafe; a restarted service finds the vehicle armed and airborne
+    and takes over in hold -- never a second take-off. The killed run's flight log reads
+    back to within a second of the kill."""
+    p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
+    cfg = config_from_dict({
+        "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},
+        "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
+        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
+    (tmp_path / "uav1.toml").write_text(describe(cfg))
+    argv = [sys.executable, "-m", "companion", "companion", "--config", str(tmp_path / "uav1.toml")]
+    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
+                    f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}", "--natnet",
+                    f"127.0.0.1:{p['natnet']}:{p['data']}", "--truth", str(tmp_path / "truth.csv")],
+                   tmp_path / "plant.log")
+    first = _spawn(argv, tmp_path / "first.log")
+    second = None
+    try:
+        time.sleep(14.0)  # take-off, entry, following
+        assert first.poll() is None, (tmp_path / "first.log").read_text()[-2000:]
+        first.send_signal(signal.SIGKILL)
+        t_kill = time.monotonic()
+        first.wait(10)
+        time.sleep(0.5)
+        second = _spawn(argv, tmp_path / "second.log")
+        time.sleep(10.0)
+        assert second.poll() is None, (tmp_path / "second.log").read_text()[-2000:]
+    finally:
+        if second is not None:
+            _stop(second, 40.0)  # SIGTERM: lands
+        _stop(plant, 10.0)
+    runs = sorted((tmp_path / "flights").glob("uav1-*"), key=lambda d: int(d.name.rsplit("-", 1)[1]))
+    assert len(runs) == 2
+    killed, restarted = read_flight(runs[0]), read_flight(runs[1])
+    assert "follow" in set(killed.mode)
+    assert t_kill - killed.t[-1] < 1.0  # at most the last second lost
+    reasons = [e.fields.get("reason", "") for e in restarted.events if e.kind == "transition"]
+    assert any("airborne" in r and "hold" in r for r in reasons), reasons
+    assert "takeoff" not in set(restarted.mode)
+    truth = read_truth(tmp_path / "truth.csv")
+    airborne_from = np.nonzero(~truth.landed)[0][0]
+    landed_again = np.nonzero(truth.landed[airborne_from:])[0]
+    end = airborne_from + (landed_again[0] if len(landed_again) else len(truth.t) - airborne_from)
+    # Between take-off and the final landing it never touched down (no crash, no re-take-off).
+    assert truth.t[end - 1] - truth.t[airborne_from] > 20.0
+    print(f"killed run: last tick {t_kill - killed.t[-1]:.2f} s before the kill; restarted run: "
+          f"{[r for r in reasons if 'airborne' in r][0]!r}")
+
+
+_values = st.recursive(
+    st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True)
+    | st.text(max_size=20),
+    lambda children: st.lists(children, max_size=4) | st.dictionaries(st.text(max_size=10), children, max_size=4),
+    max_leaves=10)
+_sections = st.sampled_from([f for f in Config.__dataclass_fields__] + ["bogus"])
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.dictionaries(_sections, st.dictionaries(st.text(max_size=16) | st.sampled_from(
+    ["rate_hz", "kx", "mass", "url", "geofence_min", "spec", "lead", "coast_after",
+     "state_hz", "level"]), _values, max_size=4), max_size=4))
+def test_any_config_input_is_accepted_or_refused_with_the_key_named(data):
+    try:
+        cfg = config_from_dict(data)
+    except ConfigError as exc:
+        assert str(exc) and len(str(exc)) < 300
+        first = str(exc).split(":")[0]
+        assert first.split(".")[0] in data or first.startswith(("config", "vehicle", "estimator",
+                                                                  "failsafe", "field"))
+    else:
+        assert isinstance(cfg, Config)
