@@ -88,3 +88,111 @@ def test_any_config_input_is_accepted_or_refused_with_the_key_named(data):
                                                                   "failsafe", "field"))
     else:
         assert isinstance(cfg, Config)
+
+
+class _Relay:
+    """A UDP relay between the plant and the companion that can cut the MAVLink link
+    (both directions) while the mocap keeps streaming: a radio dropping out."""
+
+    def __init__(self, companion_port: int) -> None:
+        import socket
+        import threading
+
+        self.to_companion = ("127.0.0.1", companion_port)
+        self.a = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the plant talks to a
+        self.a.bind(("127.0.0.1", 0))
+        self.b = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the companion talks to b
+        self.b.bind(("127.0.0.1", 0))
+        for s in (self.a, self.b):
+            s.settimeout(0.05)
+        self.port = self.a.getsockname()[1]
+        self.plant_addr = None
+        self.cut = False
+        self.dropped = 0
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._pump, args=(self.a, True), daemon=True),
+                         threading.Thread(target=self._pump, args=(self.b, False), daemon=True)]
+        for t in self._threads:
+            t.start()
+
+    def _pump(self, sock, from_plant: bool) -> None:
+        import socket
+
+        while not self._stop.is_set():
+            try:
+                data, addr = sock.recvfrom(65536)
+            except socket.timeout:
+                continue
+            except OSError:
+                return
+            if from_plant:
+                self.plant_addr = addr
+            if self.cut:
+                self.dropped += 1
+                continue
+            if from_plant:
+                self.b.sendto(data, self.to_companion)
+            elif self.plant_addr is not None:
+                self.a.sendto(data, self.plant_addr)
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(1.0)
+        self.a.close()
+        self.b.close()
+
+
+@pytest.mark.timeout(180)
+def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_path):
+    """0.5 s without MAVLink: below PX4's COM_OF_LOSS_T (1 s), flight goes on in the
+    field. 5 s: the autopilot's offboard-loss failsafe holds the vehicle; when the link
+    comes back the service sees it out of offboard and yields -- it does not fight."""
+    p = {k: free_port() for k in ("companion", "natnet", "data")}
+    relay = _Relay(p["companion"])
+    cfg = config_from_dict({
+        "link": {"url": f"udpin:127.0.0.1:{p['companion']}"},
+        "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
+        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
+    (tmp_path / "uav1.toml").write_text(describe(cfg))
+    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
+                    f"udp://127.0.0.1:{relay.port}", "--natnet",
+                    f"127.0.0.1:{p['natnet']}:{p['data']}", "--truth", str(tmp_path / "truth.csv")],
+                   tmp_path / "plant.log")
+    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
+                   str(tmp_path / "uav1.toml")], tmp_path / "companion.log")
+    try:
+        time.sleep(14.0)
+        assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+        relay.cut = True
+        time.sleep(0.5)
+        relay.cut = False
+        t_short = time.monotonic()
+        time.sleep(5.0)
+        relay.cut = True
+        t_long = time.monotonic()
+        time.sleep(5.0)
+        relay.cut = False
+        time.sleep(4.0)
+    finally:
+        _stop(comp, 40.0)
+        _stop(plant, 10.0)
+        relay.close()
+    rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
+    trans = [(e.t, e.fields.get("new"), e.fields.get("reason", "")) for e in rec.events
+             if e.kind == "transition"]
+    before_long = [x for x in trans if x[0] < t_long]
+    assert [x[1] for x in before_long][-1] == "follow", before_long  # the short cut: nothing
+    after = [x for x in trans if x[0] >= t_long]
+    assert after and after[0][1] == "yielded" and "left offboard" in after[0][2], after
+    # The forwarded vision rides the same link: in the long cut PX4 loses its position
+    # too and its failsafe lands the vehicle (COM_OBL_RC_ACT without a valid position).
+    # Whatever the autopilot chose, the vehicle came down gently, and stayed airborne
+    # through the short cut.
+    truth = read_truth(tmp_path / "truth.csv")
+    vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
+    assert np.max(vz) < 1.0  # m/s down, at most: no fall
+    plant_log = (tmp_path / "plant.log").read_text()
+    print(f"dropped {relay.dropped} MAVLink datagrams; after the long cut: {after[0][2]!r}; "
+          f"max descent {np.max(vz):.2f} m/s")
+    assert "AUTO.LAND" in plant_log or "AUTO.LOITER" in plant_log or "Hold" in plant_log
