@@ -167,7 +167,6 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_
         relay.cut = True
         time.sleep(0.5)
         relay.cut = False
-        t_short = time.monotonic()
         time.sleep(5.0)
         relay.cut = True
         t_long = time.monotonic()
@@ -196,3 +195,91 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_
     print(f"dropped {relay.dropped} MAVLink datagrams; after the long cut: {after[0][2]!r}; "
           f"max descent {np.max(vz):.2f} m/s")
     assert "AUTO.LAND" in plant_log or "AUTO.LOITER" in plant_log or "Hold" in plant_log
+
+
+@pytest.mark.timeout(180)
+def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
+    """While the vehicle follows the limit cycle, a second sender floods the NatNet
+    multicast group at 5x the frame rate with NaN and denormalised quaternions, a wrong
+    rigid-body id, single 1 m jumps, a frozen (repeated) frame and absurd timestamps.
+    The flight goes on in the field, no failsafe, each kind counted."""
+    import math
+    import random
+    import socket
+
+    from companion.demo import _clock_offset
+    from fields.paper import CENTRE
+    from sitl_plant.natnet import MocapFrame, RigidBodySample, encode_frame, ned_to_motive
+
+    group = f"239.255.{random.randint(1, 250)}.{random.randint(1, 250)}"
+    p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
+    cfg = config_from_dict({
+        "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},
+        "mocap": {"command_port": p["natnet"], "data_port": p["data"], "multicast": group},
+        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
+    (tmp_path / "uav1.toml").write_text(describe(cfg))
+    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
+                    f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}", "--natnet",
+                    f"127.0.0.1:{p['natnet']}:{p['data']}", "--natnet-multicast", group,
+                    "--truth", str(tmp_path / "truth.csv")], tmp_path / "plant.log")
+    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
+                   str(tmp_path / "uav1.toml")], tmp_path / "companion.log")
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+    sent = {}
+    try:
+        time.sleep(16.0)
+        assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+        t0 = time.monotonic()
+        k = 0
+        on_circle = (CENTRE[0] + 1.0, CENTRE[1], CENTRE[2])
+        while time.monotonic() - t0 < 4.0:
+            k += 1
+            # Single 1 m jumps 10 times a second; the rest a flood of the other kinds.
+            kind = "jump" if k % 60 == 0 else ("nan", "denormalised", "wrong_id", "frozen",
+                                               "clock")[k % 5]
+            pos, q = ned_to_motive(on_circle, (1.0, 0.0, 0.0, 0.0))
+            rb_id, frame_no, t_exp = 1, 10**7 + k, 0.0
+            if kind == "nan":
+                q = (math.nan, q[1], q[2], q[3])
+            elif kind == "denormalised":
+                q = (0.0, 0.0, 0.0, 2.0)
+            elif kind == "wrong_id":
+                rb_id = 7
+            elif kind == "frozen":
+                frame_no = 1
+            elif kind == "clock":
+                t_exp = 1e9
+            elif kind == "jump":  # 1 m outside the circle
+                pos = (pos[0] + 1.0, pos[1], pos[2])
+            frame = MocapFrame(frame_no, t_exp, t_exp, (RigidBodySample(rb_id, pos, q, 0.0, True),))
+            tx.sendto(encode_frame(frame), (group, p["data"]))
+            sent[kind] = sent.get(kind, 0) + 1
+            time.sleep(1 / 600)
+        t1 = time.monotonic()
+        time.sleep(3.0)
+        assert comp.poll() is None
+    finally:
+        tx.close()
+        _stop(comp, 40.0)
+        _stop(plant, 10.0)
+    rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
+    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
+    assert not fs, fs
+    inside = (rec.t >= t0) & (rec.t <= t1)
+    assert set(rec.mode[inside]) == {"follow"}
+    counts = [e.fields for e in rec.events if e.kind == "stop" and "poses" in e.fields][-1]
+    poses, mocap = counts["poses"], counts["mocap"]
+    print("sent", sent, "estimator", poses, "receiver", {k: v for k, v in mocap.items() if v})
+    assert poses["invalid"] >= 0.8 * (sent["nan"] + sent["denormalised"])
+    assert poses["outlier"] >= 1 and poses["reset"] == 0
+    assert mocap["missing_body"] >= 0.8 * sent["wrong_id"]
+    # Tracking on the truth through the flood (clock aligned on the take-off).
+    truth = read_truth(tmp_path / "truth.csv")
+    t_plant0 = _clock_offset(truth, rec, 0.0)
+    w = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t1)
+    rad = np.hypot(truth.position[w, 0] - CENTRE[0], truth.position[w, 1] - CENTRE[1]) - 1.0
+    print(f"radial error during the flood: RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, "
+          f"max {np.abs(rad).max() * 1e3:.1f} mm")
+    assert np.abs(rad).max() < 0.05
