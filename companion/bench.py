@@ -10,6 +10,7 @@
   limit cycle; the figures are the tick periods (jitter against 2 ms), late ticks, and
   the latency from a mocap pose's arrival to the first setpoint sent after it.
   Goal: p99 period jitter <= 1 ms.
+* soak: a 30-minute lockstep flight: memory and speed trends, tracking per 30 s.
 * fleet: N vehicles as real processes on loopback with a zenoh router
   (companion.loopback): missed control ticks and zenoh state samples lost.
 """
@@ -132,6 +133,8 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
 
 
 def measure(quick: bool = False, what: str = "tick") -> dict:
+    if what == "soak":
+        return {"quick": quick, "goals": GOALS, **measure_soak(2.0 if quick else 30.0)}
     if what == "fleet":
         return {"what": "fleet", "quick": quick, "goals": GOALS,
                 **measure_fleet(3 if quick else 10, 10.0 if quick else 20.0)}
@@ -144,6 +147,16 @@ def measure(quick: bool = False, what: str = "tick") -> dict:
 
 def format_table(f: dict) -> str:
     g = f["goals"]
+    if f["what"] == "soak":
+        return "\n".join([
+            f"lockstep soak: {f['minutes']:.1f} min of the limit cycle",
+            f"  resident memory {f['rss_mb_first']:.1f} -> {f['rss_mb_last']:.1f} MB "
+            f"(slope {f['rss_slope_mb_per_min']:+.3f} MB/min)",
+            f"  wall per 30 s of flight {f['wall_s_per_30s_first']:.2f} -> "
+            f"{f['wall_s_per_30s_last']:.2f} s (slope {f['wall_slope_s_per_min']:+.4f} s/min)",
+            f"  radial RMS per 30 s: first {f['radial_rms_mm_first']:.2f} mm, last "
+            f"{f['radial_rms_mm_last']:.2f} mm, worst {f['radial_rms_mm_max']:.2f} mm",
+            f"  failsafes: {f['failsafes'] or 'none'}"])
     if f["what"] == "fleet":
         return "\n".join([
             f"fleet on loopback: {f['vehicles']} vehicles at {f['rate_hz']:.0f} Hz, "
@@ -238,3 +251,38 @@ def measure_fleet(n: int, seconds: float, rate_hz: float = 100.0) -> dict:
             "missed_ticks_max": float(np.max(missed)) if missed else float("nan"),
             "state_loss_mean": float(np.mean(lost)) if lost else float("nan"),
             "state_loss_max": float(np.max(lost)) if lost else float("nan")}
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 1e6  # resident pages
+
+
+def measure_soak(minutes: float) -> dict:
+    """A long lockstep flight of the limit cycle in 30 s chunks: resident memory and wall
+    time per chunk (their slopes: a leak or a slow-down shows as a trend), and the
+    tracking error per chunk (from the plant's truth)."""
+    import fields
+    from companion.config import Config
+    from companion.sim import LockstepSim
+    from fields.paper import CENTRE, limit_cycle
+
+    sim = LockstepSim(Config(), fields.from_spec(limit_cycle(1.4)), start=(0.5, 0.0, 0.0))
+    sim.run(15.0)  # on the cycle
+    chunks = max(2, int(minutes * 2))
+    rss, wall, err = [], [], []
+    for _ in range(chunks):
+        a = time.perf_counter()
+        r = sim.run(30.0, truth_hz=20.0)
+        wall.append(time.perf_counter() - a)
+        rss.append(_rss_mb())
+        rad = np.hypot(r.position[:, 0] - CENTRE[0], r.position[:, 1] - CENTRE[1]) - 1.0
+        err.append(float(np.sqrt(np.mean(rad ** 2))))
+    m = np.arange(chunks) * 0.5  # minutes of flight
+    return {"what": "soak", "minutes": chunks * 0.5, "rss_mb_first": rss[0], "rss_mb_last": rss[-1],
+            "rss_slope_mb_per_min": float(np.polyfit(m, rss, 1)[0]),
+            "wall_s_per_30s_first": wall[0], "wall_s_per_30s_last": wall[-1],
+            "wall_slope_s_per_min": float(np.polyfit(m, wall, 1)[0]),
+            "radial_rms_mm_first": err[0] * 1e3, "radial_rms_mm_last": err[-1] * 1e3,
+            "radial_rms_mm_max": max(err) * 1e3,
+            "failsafes": [t.reason for t in sim.core.supervisor.transitions if t.failsafe]}

@@ -15,6 +15,7 @@ TARGETS = {  # name -> (module, options for its measure())
     "tick": ("companion.bench", {"what": "tick"}),
     "loop": ("companion.bench", {"what": "loop"}),
     "fleet": ("companion.bench", {"what": "fleet"}),
+    "soak": ("companion.bench", {"what": "soak"}),
 }
 
 
