@@ -108,7 +108,10 @@ class _Relay:
         self.port = self.a.getsockname()[1]
         self.plant_addr = None
         self.cut = False
-        self.dropped = 0
+        self.loss = self.duplicate = self.reorder = 0.0  # probabilities per datagram
+        self.dropped = self.duplicated = self.reordered = 0
+        self._rng = __import__("random").Random(7)
+        self._held = {True: None, False: None}
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._pump, args=(self.a, True), daemon=True),
                          threading.Thread(target=self._pump, args=(self.b, False), daemon=True)]
@@ -127,13 +130,25 @@ class _Relay:
                 return
             if from_plant:
                 self.plant_addr = addr
-            if self.cut:
+            rng = self._rng
+            if self.cut or rng.random() < self.loss:
                 self.dropped += 1
                 continue
-            if from_plant:
-                self.b.sendto(data, self.to_companion)
-            elif self.plant_addr is not None:
-                self.a.sendto(data, self.plant_addr)
+            out = [data]
+            if rng.random() < self.duplicate:
+                out.append(data)
+                self.duplicated += 1
+            if self._held[from_plant] is not None:  # a held datagram goes out after this one
+                out.append(self._held[from_plant])
+                self._held[from_plant] = None
+            elif rng.random() < self.reorder:
+                self._held[from_plant] = out.pop(0)
+                self.reordered += 1
+            for d in out:
+                if from_plant:
+                    self.b.sendto(d, self.to_companion)
+                elif self.plant_addr is not None:
+                    self.a.sendto(d, self.plant_addr)
 
     def close(self) -> None:
         self._stop.set()
@@ -282,4 +297,50 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
     rad = np.hypot(truth.position[w, 0] - CENTRE[0], truth.position[w, 1] - CENTRE[1]) - 1.0
     print(f"radial error during the flood: RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, "
           f"max {np.abs(rad).max() * 1e3:.1f} mm")
+    assert np.abs(rad).max() < 0.05
+
+
+@pytest.mark.timeout(180)
+def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path):
+    """20 % of MAVLink datagrams lost each way, 10 % duplicated, 10 % reordered, for 8 s
+    while following: no failsafe, still following, tracking held (truth)."""
+    from companion.demo import _clock_offset
+    from fields.paper import CENTRE
+
+    p = {k: free_port() for k in ("companion", "natnet", "data")}
+    relay = _Relay(p["companion"])
+    cfg = config_from_dict({
+        "link": {"url": f"udpin:127.0.0.1:{p['companion']}"},
+        "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
+        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
+    (tmp_path / "uav1.toml").write_text(describe(cfg))
+    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink", f"udp://127.0.0.1:{relay.port}",
+                    "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}",
+                    "--truth", str(tmp_path / "truth.csv")], tmp_path / "plant.log")
+    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
+                   str(tmp_path / "uav1.toml")], tmp_path / "companion.log")
+    try:
+        time.sleep(15.0)
+        assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+        relay.loss, relay.duplicate, relay.reorder = 0.2, 0.1, 0.1
+        t0 = time.monotonic()
+        time.sleep(8.0)
+        t1 = time.monotonic()
+        relay.loss = relay.duplicate = relay.reorder = 0.0
+        time.sleep(1.0)
+    finally:
+        _stop(comp, 40.0)
+        _stop(plant, 10.0)
+        relay.close()
+    rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
+    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
+    assert not fs, fs
+    assert set(rec.mode[(rec.t >= t0) & (rec.t <= t1)]) == {"follow"}
+    truth = read_truth(tmp_path / "truth.csv")
+    t_plant0 = _clock_offset(truth, rec, 0.0)
+    w = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t1)
+    rad = np.hypot(truth.position[w, 0] - CENTRE[0], truth.position[w, 1] - CENTRE[1]) - 1.0
+    print(f"lossy link: {relay.dropped} lost, {relay.duplicated} duplicated, {relay.reordered} "
+          f"reordered; radial RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, max "
+          f"{np.abs(rad).max() * 1e3:.1f} mm")
     assert np.abs(rad).max() < 0.05
