@@ -146,3 +146,41 @@ def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
     for k, dest in enumerate(((1.6, 1.6), (1.6, -0.6), (-0.8, 2.6))):
         i = np.nonzero(~tr[k].landed[:n])[0][-1]  # last airborne sample
         assert np.hypot(P[k][i, 0] - dest[0], P[k][i, 1] - dest[1]) < 0.35, (k, P[k][i])
+
+
+@pytest.mark.timeout(180)
+def test_router_down_and_back_the_fleet_flies_on_and_reconnects(tmp_path):
+    """zenoh is not in the control path: with the router killed the vehicles keep
+    following; once it is back, ground stations see them and reach them again."""
+    from companion.config import ZenohConfig
+    from companion.ground import GroundStation
+
+    specs = [destination((0.6, 0.0, -0.5)), destination((0.6, 1.4, -0.5))]
+    with fleet(tmp_path, specs) as f:
+        time.sleep(13.0)
+        router = f.procs["router"]
+        router.kill()
+        router.wait(10)
+        time.sleep(4.0)
+        f.procs["router"] = subprocess.Popen(
+            [sys.executable, "-m", "companion", "router", "--listen", f.router],
+            stdout=open(tmp_path / "router2.log", "w"), stderr=subprocess.STDOUT)
+        time.sleep(5.0)
+        assert not [n for n in f.dead() if n != "router"]
+        gs = GroundStation(ZenohConfig(mode="client", connect=f.router))
+        try:
+            deadline = time.monotonic() + 20.0
+            while time.monotonic() < deadline and sorted(gs.alive()) != ["uav1", "uav2"]:
+                time.sleep(0.5)
+            assert sorted(gs.alive()) == ["uav1", "uav2"]
+            d = gs.push_field("uav1", destination((0.7, 0.0, -0.5)))
+            assert d.accepted and d.version == 2, d.reason
+        finally:
+            gs.close()
+    from companion.flightlog import read_flight
+
+    for run in sorted((tmp_path / "flights").glob("uav*")):
+        rec = read_flight(run)
+        fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
+        assert not fs, (run.name, fs)
+        assert "follow" in set(rec.mode)
