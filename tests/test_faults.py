@@ -344,3 +344,57 @@ def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path)
           f"reordered; radial RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, max "
           f"{np.abs(rad).max() * 1e3:.1f} mm")
     assert np.abs(rad).max() < 0.05
+
+
+def _fly(tmp_path, plant_args=(), mocap=None, seconds=20.0):
+    """Plant + companion processes for `seconds`; returns (flight record, truth)."""
+    p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
+    cfg = config_from_dict({
+        "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},
+        "mocap": {"command_port": p["natnet"], "data_port": p["data"], **(mocap or {})},
+        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
+    (tmp_path / "uav1.toml").write_text(describe(cfg))
+    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
+                    f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}", "--natnet",
+                    f"127.0.0.1:{p['natnet']}:{p['data']}", "--truth", str(tmp_path / "truth.csv"),
+                    *plant_args], tmp_path / "plant.log")
+    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
+                   str(tmp_path / "uav1.toml")], tmp_path / "companion.log")
+    try:
+        time.sleep(seconds)
+        assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+    finally:
+        _stop(comp, 40.0)
+        _stop(plant, 10.0)
+    return read_flight(next((tmp_path / "flights").glob("uav1-*"))), read_truth(tmp_path / "truth.csv")
+
+
+@pytest.mark.timeout(120)
+def test_dropped_frames_and_100ms_bursts_are_flown_through(tmp_path):
+    """5 % of mocap frames dropped singly plus bursts of 12 frames (100 ms) starting at
+    1 % a frame, the whole flight: the estimator coasts through each, no failsafe."""
+    from fields.paper import CENTRE
+
+    rec, truth = _fly(tmp_path, ("--mocap-dropout", "0.05", "0.01", "12"), seconds=24.0)
+    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
+    assert not fs, fs
+    follow = rec.mode == "follow"
+    assert follow.sum() > 200 * 8  # >= 8 s following at 200 Hz
+    assert rec.est_age[follow].max() > 0.09  # bursts did happen while following
+    late = truth.t > truth.t[-1] - 6.0
+    rad = np.hypot(truth.position[late, 0] - CENTRE[0], truth.position[late, 1] - CENTRE[1]) - 1.0
+    print(f"longest pose gap in follow {rec.est_age[follow].max() * 1e3:.0f} ms; radial RMS "
+          f"(last 6 s of truth) {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm")
+    assert np.sqrt(np.mean(rad ** 2)) < 0.02
+
+
+@pytest.mark.timeout(120)
+def test_wrong_rigid_body_id_never_arms(tmp_path):
+    """Configured for a rigid body the mocap does not stream: no estimate, so the
+    service never arms, and says why."""
+    rec, truth = _fly(tmp_path, mocap={"rigid_body": 5}, seconds=8.0)
+    assert not truth.armed.any() and truth.landed.all()
+    assert set(rec.mode) <= {"connecting", "preflight"}
+    stop = [e for e in rec.events if e.kind == "stop" and "mocap" in e.fields][-1]
+    assert stop.fields["mocap"]["missing_body"] > 500  # every frame, at 120 Hz
+    assert stop.fields["poses"]["fused"] == 0
