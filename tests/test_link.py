@@ -188,7 +188,8 @@ async def _px4_session(plant, cfg: LinkConfig, rec: Recorder) -> None:
             assert link.telemetry.velocity == pytest.approx((0, 0, 0), abs=0.05)
             assert v.core.vision.count > 0
             armed = await link.command_long(400, (1,))
-            assert armed.ok and armed.text == "MAV_RESULT_ACCEPTED"
+            # The text also carries any STATUSTEXT the autopilot sent during the exchange.
+            assert armed.ok and armed.text.split(";")[0] == "MAV_RESULT_ACCEPTED"
             await until(lambda: link.telemetry.armed, what="armed HEARTBEAT")
 
             # Parameters: floats, PX4's bytewise integers, unknown names, preflight.
