@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.config import config_from_dict, describe
+from companion.demo import _stop
 
 __all__ = ["Fleet", "fleet", "consecutive_ports"]
 
@@ -60,16 +61,6 @@ class Fleet:
 
     def dead(self) -> list[str]:
         return [n for n, p in self.procs.items() if p.poll() is not None]
-
-
-def _stop(p: subprocess.Popen, timeout: float) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-    try:
-        p.wait(timeout)
-    except subprocess.TimeoutExpired:
-        p.kill()
-        p.wait(5)
 
 
 @contextlib.contextmanager
