@@ -181,38 +181,45 @@ class Config:
         return dataclasses.replace(self, **sections)
 
 
+def _show(value: Any) -> str:
+    # A bad value is quoted in the error, but never at any length (a whole table pasted
+    # under a number's key would drown the key that names the problem).
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 def _check(value: Any, default: Any, meta: dict, key: str) -> Any:
     if isinstance(default, bool):
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: must be true or false, got {value!r}")
+            raise ConfigError(f"{key}: must be true or false, got {_show(value)}")
         return value
     if isinstance(default, (int, float)):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: must be a number, got {value!r}")
+            raise ConfigError(f"{key}: must be a number, got {_show(value)}")
         if not math.isfinite(value):
-            raise ConfigError(f"{key}: must be finite, got {value!r}")
+            raise ConfigError(f"{key}: must be finite, got {_show(value)}")
         for b, ok, text in (("ge", value >= (meta["ge"] or 0), ">="),
                             ("gt", value > (meta["gt"] or 0), ">"),
                             ("le", value <= (meta["le"] or 0), "<=")):
             if meta[b] is not None and not ok:
-                raise ConfigError(f"{key}: must be {text} {meta[b]:g}, got {value!r}")
+                raise ConfigError(f"{key}: must be {text} {meta[b]:g}, got {_show(value)}")
         if isinstance(default, int) and not isinstance(value, int):
-            raise ConfigError(f"{key}: must be an integer, got {value!r}")
+            raise ConfigError(f"{key}: must be an integer, got {_show(value)}")
         return type(default)(value)
     if isinstance(default, str):
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: must be a string, got {value!r}")
+            raise ConfigError(f"{key}: must be a string, got {_show(value)}")
         if meta["choices"] and value not in meta["choices"]:
-            raise ConfigError(f"{key}: must be one of {', '.join(meta['choices'])}, got {value!r}")
+            raise ConfigError(f"{key}: must be one of {', '.join(meta['choices'])}, got {_show(value)}")
         return value
     if isinstance(default, tuple):
         if not isinstance(value, (list, tuple)) or (default and len(value) != len(default)) or (
                 not default and len(value) not in (0, 3)):
             n = len(default) or 3
-            raise ConfigError(f"{key}: must be a list of {n} numbers, got {value!r}")
+            raise ConfigError(f"{key}: must be a list of {n} numbers, got {_show(value)}")
         for i, v in enumerate(value):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ConfigError(f"{key}[{i}]: must be a finite number, got {v!r}")
+                raise ConfigError(f"{key}[{i}]: must be a finite number, got {_show(v)}")
         return tuple(float(v) for v in value)
     raise AssertionError(key)
 
