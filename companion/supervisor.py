@@ -61,6 +61,8 @@ class Supervisor:
             self.failsafes.append(reason)
         self.mode = new
         self.since = t
+        if new not in FLYING:  # the autopilot's landing is over (or no longer ours to await)
+            self.autopilot_landing = False
         return tr
 
     def inside_fence(self, p) -> bool:

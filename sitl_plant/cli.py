@@ -65,6 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
       help="per-frame drop probability, burst start probability, burst length in frames")
     a("--mocap-lost", type=float, nargs=2, default=(0.0, 0.5), metavar=("P", "S"),
       help="per-frame probability that a body loses tracking, and for how long (s)")
+    a("--mocap-outage", type=float, nargs=2, action="append", default=[],
+      metavar=("START", "S"), help="no mocap frames from plant time START for S seconds "
+      "(inf: never back); repeatable")
+    a("--mocap-clock-jump", type=float, nargs=2, action="append", default=[],
+      metavar=("AT", "STEP"), help="from plant time AT the mocap server's timestamps read STEP "
+      "seconds off and frame numbers restart; repeatable")
     a("--speedup", type=float, default=1.0, metavar="X",
       help="plant time runs X times faster than the wall clock (default 1)")
     a("--physics-rate", type=float, default=1000.0, metavar="HZ", help="physics rate (1000)")
@@ -91,7 +97,9 @@ def config_from_args(args: argparse.Namespace) -> PlantConfig:
             latency=args.mocap_latency[0], jitter=args.mocap_latency[1],
             dropout=args.mocap_dropout[0], burst_probability=args.mocap_dropout[1],
             burst_frames=int(args.mocap_dropout[2]), lost_tracking_probability=args.mocap_lost[0],
-            lost_tracking_duration=args.mocap_lost[1], seed=args.seed)
+            lost_tracking_duration=args.mocap_lost[1], seed=args.seed,
+            outages=tuple(map(tuple, args.mocap_outage)),
+            clock_jumps=tuple(map(tuple, args.mocap_clock_jump)))
     return PlantConfig(autopilot=args.autopilot, vehicles=args.vehicles, mavlink=args.mavlink,
                        natnet=natnet, physics_rate_hz=args.physics_rate, speedup=args.speedup,
                        truth_path=args.truth, truth_rate_hz=args.truth_rate,

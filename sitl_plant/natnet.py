@@ -54,7 +54,10 @@ class NatNetConfig:
     transmit; jitter: s, 1-sigma, added to it (never reordering frames). dropout: chance
     a frame is lost; burst_probability / burst_frames: chance a burst of that many frames
     starts; lost_tracking_probability / lost_tracking_duration: chance per frame that a body
-    loses tracking, and for how long (s)."""
+    loses tracking, and for how long (s). outages: (start, duration) pairs, s of plant
+    time, without any frame (occluded cameras, a stalled Motive; duration inf: never
+    back). clock_jumps: (at, step) pairs: from plant time ``at`` the server's clock reads
+    ``step`` s off and frame numbers restart (Motive restarted, or its host's clock stepped)."""
 
     host: str = "127.0.0.1"
     command_port: int = 1510
@@ -74,12 +77,21 @@ class NatNetConfig:
     lost_tracking_duration: float = 0.5
     mean_error: float = 0.0003
     seed: int = 1
+    outages: tuple[tuple[float, float], ...] = ()
+    clock_jumps: tuple[tuple[float, float], ...] = ()
 
     def __post_init__(self) -> None:
         if tuple(self.version) not in ((3, 0), (3, 1), (4, 0), (4, 1)):
             raise ValueError(f"NatNet version {self.version}: supported 3.0, 3.1, 4.0, 4.1")
         if not 1.0 <= self.rate_hz <= 1000.0:
             raise ValueError(f"mocap rate {self.rate_hz} Hz outside [1, 1000]")
+        for start, duration in self.outages:
+            if not (math.isfinite(start) and duration > 0):
+                raise ValueError(f"mocap outage ({start}, {duration}): needs a start and a "
+                                 "positive duration")
+        for at, step in self.clock_jumps:
+            if not (math.isfinite(at) and math.isfinite(step)):
+                raise ValueError(f"mocap clock jump ({at}, {step}): both must be finite")
         for name in ("dropout", "burst_probability", "lost_tracking_probability"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{name} must be a probability, got {getattr(self, name)}")
@@ -98,12 +110,15 @@ class RigidBodySample:
 
 @dataclass(frozen=True)
 class MocapFrame:
-    """A frame ready to encode: frame number, exposure time and transmit time (s)."""
+    """A frame ready to encode: frame number, exposure time and transmit time (s, plant
+    time: they schedule the frame), and what the server's clock reads beyond plant time
+    (stamp_offset, s: added to the encoded timestamps only)."""
 
     frame_number: int
     t_exposure: float
     t_transmit: float
     bodies: tuple[RigidBodySample, ...]
+    stamp_offset: float = 0.0
 
 
 def ned_to_motive(position, q_wxyz) -> tuple[tuple, tuple]:
@@ -148,9 +163,10 @@ def encode_frame(frame: MocapFrame, version: tuple[int, int] = (4, 1)) -> bytes:
         parts.append(_section(v, 0))             # assets
     parts += [_section(v, 0), _section(v, 0), _section(v, 0)]  # labeled, force plates, devices
     ticks = HIGH_RES_CLOCK_HZ
-    parts.append(struct.pack("<IId3Q", 0, 0, frame.t_exposure, int(frame.t_exposure * ticks),
-                             int((frame.t_exposure + 0.5 * (frame.t_transmit - frame.t_exposure))
-                                 * ticks), int(frame.t_transmit * ticks)))
+    t_exp, t_tx = frame.t_exposure + frame.stamp_offset, frame.t_transmit + frame.stamp_offset
+    parts.append(struct.pack("<IId3Q", 0, 0, t_exp, max(0, int(t_exp * ticks)),
+                             max(0, int((t_exp + 0.5 * (t_tx - t_exp)) * ticks)),
+                             max(0, int(t_tx * ticks))))
     if v >= (4, 1):
         parts.append(struct.pack("<II", 0, 0))   # precision (PTP) timestamp: not synced
     parts.append(struct.pack("<hi", 0, 0))       # frame params, end-of-data tag
@@ -199,6 +215,8 @@ class MocapSampler:
         self._lost_until: dict[int, float] = {}
         self._last_transmit = -math.inf
         self.dropped = 0
+        self._stamp_offset = 0.0
+        self._jumps = sorted(cfg.clock_jumps)  # not yet applied
         self._dq = np.empty((0, 4))  # pre-drawn attitude-noise quaternions (drawn in batches)
 
     def _attitude_noise(self, n: int) -> np.ndarray:
@@ -212,7 +230,13 @@ class MocapSampler:
     def sample(self, t: float, bodies: list[tuple[int, TruthState]]) -> MocapFrame | None:
         """The frame exposed at t (s), or None if it is lost (dropout / burst)."""
         c, r = self.cfg, self.rng
+        while self._jumps and t >= self._jumps[0][0]:
+            self._stamp_offset += self._jumps.pop(0)[1]
+            self.frame_number = 0
         self.frame_number += 1
+        if any(start <= t < start + duration for start, duration in c.outages):
+            self.dropped += 1
+            return None
         if self._burst_left > 0:
             self._burst_left -= 1
             self.dropped += 1
@@ -249,7 +273,7 @@ class MocapSampler:
         transmit = t + c.latency + (r.gauss(0.0, c.jitter) if c.jitter else 0.0)
         transmit = max(transmit, self._last_transmit, t)  # a stream never reorders
         self._last_transmit = transmit
-        return MocapFrame(self.frame_number, t, transmit, tuple(out))
+        return MocapFrame(self.frame_number, t, transmit, tuple(out), self._stamp_offset)
 
 
 # ---- asyncio shell -----------------------------------------------------------------------

@@ -114,6 +114,23 @@ def test_mocap_dropout_holds_then_lost_lands():
     assert np.ptp(r.position[i, :2], axis=0).max() < 0.5
 
 
+def test_after_an_autopilot_landing_a_takeoff_command_flies_again():
+    """The lost-estimate failsafe hands the landing to the autopilot; once it has landed
+    and disarmed, a take-off command is the service's again (setpoints streamed, offboard,
+    armed, airborne)."""
+    def takeoff_at_20s(sim, t):
+        if abs(t - 20.0) < 1e-4:
+            assert sim.core.supervisor.mode is FlightMode.DISARMED
+            assert sim.core.command(t, "takeoff")[0]
+
+    sim = LockstepSim(Config(), LC, start=(0.5, 0.0, 0.0),
+                      mocap=MocapModel(dropouts=((10.0, 11.0),)))
+    r = sim.run(30.0, on_tick=takeoff_at_20s)
+    modes = [t.new for t in r.transitions]
+    assert modes.count(FlightMode.TAKEOFF) == 2, [t.reason for t in r.transitions]
+    assert r.position[-1, 2] < -0.3
+
+
 def test_geofence_breach_holds_inside():
     cfg = config_from_dict({"failsafe": {"geofence_min": [-3.0, 0.8, -2.5],
                                          "geofence_max": [5.0, 5.0, 0.2]}})

@@ -398,3 +398,90 @@ def test_wrong_rigid_body_id_never_arms(tmp_path):
     stop = [e for e in rec.events if e.kind == "stop" and "mocap" in e.fields][-1]
     assert stop.fields["mocap"]["missing_body"] > 500  # every frame, at 120 Hz
     assert stop.fields["poses"]["fused"] == 0
+
+
+def _transitions_after(rec, t_from: float) -> list[tuple[float, str, str, bool]]:
+    """(t, new mode, reason, failsafe) of the transitions at or after t_from (rec's clock)."""
+    return [(e.t, e.fields.get("new"), e.fields.get("reason", ""), bool(e.fields.get("failsafe")))
+            for e in rec.events if e.kind == "transition" and e.t >= t_from]
+
+
+def _descent_and_drift(truth, t_from: float) -> tuple[float, float]:
+    """Max descent rate (m/s) over the flight, and the largest horizontal distance (m)
+    from where the vehicle was at plant time t_from to anywhere it went afterwards."""
+    vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
+    after = truth.t >= t_from
+    p = truth.position[after]
+    drift = np.hypot(p[:, 0] - p[0, 0], p[:, 1] - p[0, 1]).max()
+    return float(np.max(vz)), float(drift)
+
+
+@pytest.mark.timeout(120)
+def test_one_second_mocap_outage_holds_lands_and_the_estimate_recovers(tmp_path):
+    """No mocap frame for 1 s while following: coasting (0.15 s) -> hold on the estimate,
+    lost (0.5 s) -> the autopilot lands; once frames are back the estimate is fresh
+    again within a frame or two, and the landing finishes under control."""
+    from companion.demo import _clock_offset
+
+    rec, truth = _fly(tmp_path, ("--mocap-outage", "18", "1"), seconds=30.0)
+    t0 = _clock_offset(truth, rec, 0.0)  # companion time of plant t = 0
+    tr = _transitions_after(rec, t0 + 17.5)
+    assert [x[1] for x in tr[:2]] == ["hold", "land"], tr
+    assert "coasting" in tr[0][2] and tr[0][3] and "lost" in tr[1][2] and tr[1][3], tr
+    assert tr[0][0] - t0 < 18.0 + 0.15 + 0.1 and tr[1][0] - t0 < 18.0 + 0.5 + 0.1, tr
+    back = (rec.t - t0 > 19.0) & (rec.est_age < 0.05)
+    recovered = rec.t[back][0] - t0 - 19.0
+    assert recovered < 0.1
+    descent, drift = _descent_and_drift(truth, 18.0)
+    assert descent < 1.0 and drift < 1.0
+    assert truth.landed[-1] and not truth.armed[-1]
+    assert rec.mode[-1] == "disarmed"
+    print(f"1 s mocap outage: hold after {tr[0][0] - t0 - 18.0:.3f} s, land after "
+          f"{tr[1][0] - t0 - 18.0:.3f} s; estimate fresh {recovered * 1e3:.0f} ms after the "
+          f"frames return; max horizontal travel from the outage point {drift:.2f} m; max "
+          f"descent {descent:.2f} m/s; landed and disarmed")
+
+
+@pytest.mark.timeout(120)
+def test_permanent_mocap_loss_lands_blind_and_disarms(tmp_path):
+    """The mocap goes away for good while following: hold, then the autopilot's land;
+    PX4 descends without a position; touch-down, disarm, and the service stays up."""
+    from companion.demo import _clock_offset
+
+    rec, truth = _fly(tmp_path, ("--mocap-outage", "18", "inf"), seconds=30.0)
+    t0 = _clock_offset(truth, rec, 0.0)
+    tr = _transitions_after(rec, t0 + 17.5)
+    assert [x[1] for x in tr[:2]] == ["hold", "land"] and tr[1][3], tr
+    assert rec.est_health[-1] == "lost"
+    descent, drift = _descent_and_drift(truth, 18.0)
+    assert descent < 1.0 and drift < 1.5
+    assert truth.landed[-1] and not truth.armed[-1]
+    down = truth.t[np.nonzero(~truth.armed & (truth.t > 18.0))[0][0]] - 18.0
+    print(f"permanent mocap loss: land after {tr[1][0] - t0 - 18.0:.3f} s, disarmed on the "
+          f"ground {down:.1f} s after the loss; max horizontal drift {drift:.2f} m; max "
+          f"descent {descent:.2f} m/s")
+
+
+@pytest.mark.timeout(120)
+def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(tmp_path):
+    """Motive restarted (timestamps back to 0, frame numbers from 1) and later its host's
+    clock stepped a day forward, while following: poses are timed by arrival, so the
+    flight goes on, no failsafe, no pose lost to either."""
+    from companion.demo import _clock_offset
+    from fields.paper import CENTRE
+
+    rec, truth = _fly(tmp_path, ("--mocap-clock-jump", "17", "-17", "--mocap-clock-jump", "20",
+                                 "86400"), seconds=24.0)
+    t0 = _clock_offset(truth, rec, 0.0)
+    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
+    assert not fs, fs
+    w = (rec.t - t0 > 16.0) & (rec.t - t0 < 22.0)
+    assert set(rec.mode[w]) == {"follow"}
+    assert rec.est_age[w].max() < 0.05  # not one frame was dropped as a duplicate
+    poses = [e.fields for e in rec.events if e.kind == "stop" and "poses" in e.fields][-1]["poses"]
+    assert poses["duplicate"] + poses["out_of_order"] < 5, poses
+    tw = (truth.t > 16.0) & (truth.t < 22.0)
+    rad = np.hypot(truth.position[tw, 0] - CENTRE[0], truth.position[tw, 1] - CENTRE[1]) - 1.0
+    print(f"mocap clock jumps: poses {poses}; radial max {np.abs(rad).max() * 1e3:.1f} mm, "
+          f"longest pose gap {rec.est_age[w].max() * 1e3:.0f} ms")
+    assert np.abs(rad).max() < 0.03
