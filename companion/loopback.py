@@ -1,7 +1,8 @@
 """A fleet on loopback: one plant process with N vehicles, N companion processes and a
-zenoh router process, every part as it runs in the field, on 127.0.0.1.
+zenoh router process, every part as it runs in the field, on 127.0.0.1; and a single
+vehicle without zenoh (:func:`solo`: one plant process, one companion process).
 
-Used by the fleet tests and `flatfield bench fleet`. Vehicle i (from 0) is the plant's
+Used by the fleet and fault tests, `flatfield bench fleet` and `bench soak-realtime`. Vehicle i (from 0) is the plant's
 sysid 1 + i, starting at (0, i, 0) m NED (the plant's 1 m spacing), MAVLink on base
 port + i, mocap rigid body 1 + i; its companion is ``uav{i+1}``, a zenoh client of the
 router.
@@ -20,9 +21,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.config import config_from_dict, describe
-from companion.demo import _stop
+from companion.demo import _spawn, _stop, free_port
 
-__all__ = ["Fleet", "fleet", "consecutive_ports"]
+__all__ = ["Fleet", "fleet", "consecutive_ports", "Solo", "solo"]
 
 
 def consecutive_ports(n: int) -> int:
@@ -117,3 +118,47 @@ def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dic
         for name in ("plant", "router"):
             if name in f.procs:
                 _stop(f.procs[name], 10.0)
+
+
+@dataclass
+class Solo:
+    folder: Path
+    ports: dict  # mavlink (the service's), local (the plant's), natnet, data
+    plant: subprocess.Popen
+    companion: subprocess.Popen
+
+    @property
+    def truth(self) -> Path:
+        return self.folder / "truth.csv"
+
+    @property
+    def flights(self) -> Path:
+        return self.folder / "flights"
+
+
+@contextlib.contextmanager
+def solo(folder: Path, config: dict | None = None, plant_args: tuple = (), *,
+         mavlink_port: int | None = None):
+    """One plant process (PX4 profile, truth to ``folder/truth.csv``) and one companion
+    process on its own free ports, zenoh off unless ``config`` says otherwise;
+    ``config`` (sections as in the TOML) is merged over the ports; ``mavlink_port``
+    points the plant elsewhere (a relay in front of the service). Yields a
+    :class:`Solo`; stops the companion (SIGTERM: it lands), then the plant."""
+    p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
+    base = {"link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},
+            "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
+            "zenoh": {"enabled": False}, "log": {"dir": str(folder / "flights")}}
+    for section, values in (config or {}).items():
+        base[section] = {**base.get(section, {}), **values}
+    (folder / "uav1.toml").write_text(describe(config_from_dict(base)))
+    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
+                    f"udp://127.0.0.1:{mavlink_port or p['mavlink']}?local={p['local']}",
+                    "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}",
+                    "--truth", str(folder / "truth.csv"), *plant_args], folder / "plant.log")
+    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
+                   str(folder / "uav1.toml")], folder / "companion.log")
+    try:
+        yield Solo(folder, p, plant, comp)
+    finally:
+        _stop(comp, 40.0)
+        _stop(plant, 10.0)

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from companion.config import Config, ConfigError, config_from_dict, describe
+from companion.config import Config, ConfigError, config_from_dict
 from companion.demo import _spawn, _stop, free_port, read_truth
 from companion.flightlog import read_flight
+from companion.loopback import solo
 
 
 @pytest.mark.timeout(180)
@@ -21,33 +22,20 @@ def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
     its offboard-loss failsafe; a restarted service finds the vehicle armed and airborne
     and takes over in hold -- never a second take-off, never a fall. The killed run's
     flight log reads back to within a second of the kill."""
-    p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
-    cfg = config_from_dict({
-        "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},
-        "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
-        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
-    (tmp_path / "uav1.toml").write_text(describe(cfg))
     argv = [sys.executable, "-m", "companion", "companion", "--config", str(tmp_path / "uav1.toml")]
-    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
-                    f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}", "--natnet",
-                    f"127.0.0.1:{p['natnet']}:{p['data']}", "--truth", str(tmp_path / "truth.csv")],
-                   tmp_path / "plant.log")
-    first = _spawn(argv, tmp_path / "first.log")
-    second = None
-    try:
+    with solo(tmp_path) as v:
         time.sleep(14.0)  # take-off, entry, following
-        assert first.poll() is None, (tmp_path / "first.log").read_text()[-2000:]
-        first.send_signal(signal.SIGKILL)
+        assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+        v.companion.send_signal(signal.SIGKILL)
         t_kill = time.monotonic()
-        first.wait(10)
+        v.companion.wait(10)
         time.sleep(0.5)
         second = _spawn(argv, tmp_path / "second.log")
-        time.sleep(10.0)
-        assert second.poll() is None, (tmp_path / "second.log").read_text()[-2000:]
-    finally:
-        if second is not None:
+        try:
+            time.sleep(10.0)
+            assert second.poll() is None, (tmp_path / "second.log").read_text()[-2000:]
+        finally:
             _stop(second, 40.0)  # SIGTERM: lands
-        _stop(plant, 10.0)
     runs = sorted((tmp_path / "flights").glob("uav1-*"), key=lambda d: int(d.name.rsplit("-", 1)[1]))
     assert len(runs) == 2
     killed, restarted = read_flight(runs[0]), read_flight(runs[1])
@@ -163,34 +151,23 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_
     """0.5 s without MAVLink: below PX4's COM_OF_LOSS_T (1 s), flight goes on in the
     field. 5 s: the autopilot's offboard-loss failsafe holds the vehicle; when the link
     comes back the service sees it out of offboard and yields -- it does not fight."""
-    p = {k: free_port() for k in ("companion", "natnet", "data")}
-    relay = _Relay(p["companion"])
-    cfg = config_from_dict({
-        "link": {"url": f"udpin:127.0.0.1:{p['companion']}"},
-        "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
-        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
-    (tmp_path / "uav1.toml").write_text(describe(cfg))
-    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
-                    f"udp://127.0.0.1:{relay.port}", "--natnet",
-                    f"127.0.0.1:{p['natnet']}:{p['data']}", "--truth", str(tmp_path / "truth.csv")],
-                   tmp_path / "plant.log")
-    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
-                   str(tmp_path / "uav1.toml")], tmp_path / "companion.log")
+    port = free_port()
+    relay = _Relay(port)
     try:
-        time.sleep(14.0)
-        assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
-        relay.cut = True
-        time.sleep(0.5)
-        relay.cut = False
-        time.sleep(5.0)
-        relay.cut = True
-        t_long = time.monotonic()
-        time.sleep(5.0)
-        relay.cut = False
-        time.sleep(4.0)
+        with solo(tmp_path, {"link": {"url": f"udpin:127.0.0.1:{port}"}},
+                  mavlink_port=relay.port) as v:
+            time.sleep(14.0)
+            assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+            relay.cut = True
+            time.sleep(0.5)
+            relay.cut = False
+            time.sleep(5.0)
+            relay.cut = True
+            t_long = time.monotonic()
+            time.sleep(5.0)
+            relay.cut = False
+            time.sleep(4.0)
     finally:
-        _stop(comp, 40.0)
-        _stop(plant, 10.0)
         relay.close()
     rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
     trans = [(e.t, e.fields.get("new"), e.fields.get("reason", "")) for e in rec.events
@@ -227,23 +204,12 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
     from sitl_plant.natnet import MocapFrame, RigidBodySample, encode_frame, ned_to_motive
 
     group = f"239.255.{random.randint(1, 250)}.{random.randint(1, 250)}"
-    p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
-    cfg = config_from_dict({
-        "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},
-        "mocap": {"command_port": p["natnet"], "data_port": p["data"], "multicast": group},
-        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
-    (tmp_path / "uav1.toml").write_text(describe(cfg))
-    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
-                    f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}", "--natnet",
-                    f"127.0.0.1:{p['natnet']}:{p['data']}", "--natnet-multicast", group,
-                    "--truth", str(tmp_path / "truth.csv")], tmp_path / "plant.log")
-    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
-                   str(tmp_path / "uav1.toml")], tmp_path / "companion.log")
-    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
-    tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
     sent = {}
-    try:
+    with solo(tmp_path, {"mocap": {"multicast": group}}, ("--natnet-multicast", group)) as v, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        p, comp = v.ports, v.companion
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
         time.sleep(16.0)
         assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
         t0 = time.monotonic()
@@ -275,10 +241,6 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
         t1 = time.monotonic()
         time.sleep(3.0)
         assert comp.poll() is None
-    finally:
-        tx.close()
-        _stop(comp, 40.0)
-        _stop(plant, 10.0)
     rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
     fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
     assert not fs, fs
@@ -307,30 +269,20 @@ def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path)
     from companion.demo import _clock_offset
     from fields.paper import CENTRE
 
-    p = {k: free_port() for k in ("companion", "natnet", "data")}
-    relay = _Relay(p["companion"])
-    cfg = config_from_dict({
-        "link": {"url": f"udpin:127.0.0.1:{p['companion']}"},
-        "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
-        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
-    (tmp_path / "uav1.toml").write_text(describe(cfg))
-    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink", f"udp://127.0.0.1:{relay.port}",
-                    "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}",
-                    "--truth", str(tmp_path / "truth.csv")], tmp_path / "plant.log")
-    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
-                   str(tmp_path / "uav1.toml")], tmp_path / "companion.log")
+    port = free_port()
+    relay = _Relay(port)
     try:
-        time.sleep(15.0)
-        assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
-        relay.loss, relay.duplicate, relay.reorder = 0.2, 0.1, 0.1
-        t0 = time.monotonic()
-        time.sleep(8.0)
-        t1 = time.monotonic()
-        relay.loss = relay.duplicate = relay.reorder = 0.0
-        time.sleep(1.0)
+        with solo(tmp_path, {"link": {"url": f"udpin:127.0.0.1:{port}"}},
+                  mavlink_port=relay.port) as v:
+            time.sleep(15.0)
+            assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+            relay.loss, relay.duplicate, relay.reorder = 0.2, 0.1, 0.1
+            t0 = time.monotonic()
+            time.sleep(8.0)
+            t1 = time.monotonic()
+            relay.loss = relay.duplicate = relay.reorder = 0.0
+            time.sleep(1.0)
     finally:
-        _stop(comp, 40.0)
-        _stop(plant, 10.0)
         relay.close()
     rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
     fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
@@ -348,25 +300,10 @@ def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path)
 
 def _fly(tmp_path, plant_args=(), mocap=None, seconds=20.0):
     """Plant + companion processes for `seconds`; returns (flight record, truth)."""
-    p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
-    cfg = config_from_dict({
-        "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},
-        "mocap": {"command_port": p["natnet"], "data_port": p["data"], **(mocap or {})},
-        "zenoh": {"enabled": False}, "log": {"dir": str(tmp_path / "flights")}})
-    (tmp_path / "uav1.toml").write_text(describe(cfg))
-    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
-                    f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}", "--natnet",
-                    f"127.0.0.1:{p['natnet']}:{p['data']}", "--truth", str(tmp_path / "truth.csv"),
-                    *plant_args], tmp_path / "plant.log")
-    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
-                   str(tmp_path / "uav1.toml")], tmp_path / "companion.log")
-    try:
+    with solo(tmp_path, {"mocap": mocap} if mocap else None, plant_args) as v:
         time.sleep(seconds)
-        assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
-    finally:
-        _stop(comp, 40.0)
-        _stop(plant, 10.0)
-    return read_flight(next((tmp_path / "flights").glob("uav1-*"))), read_truth(tmp_path / "truth.csv")
+        assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+    return read_flight(next(v.flights.glob("uav1-*"))), read_truth(v.truth)
 
 
 @pytest.mark.timeout(120)

@@ -6,17 +6,15 @@ from __future__ import annotations
 import os
 import re
 import socket
-import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.config import config_from_dict, describe
-from companion.demo import _clock_offset, _spawn, _stop, free_port, read_truth
+from companion.demo import _clock_offset, free_port, read_truth
 from companion.flightlog import read_flight
+from companion.loopback import solo
 
 _TCP_LISTEN = "0A"
 
@@ -75,24 +73,13 @@ def test_signed_flight_ignores_forged_commands_and_listens_only_where_configured
     key_file = tmp_path / "mavlink.key"
     key_file.write_text(key.hex())
     key_file.chmod(0o600)
-    p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
     zenoh_port = free_port(socket.SOCK_STREAM)
-    cfg = config_from_dict({
-        "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}", "signing_key": str(key_file)},
-        "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
-        "zenoh": {"listen": f"tcp/127.0.0.1:{zenoh_port}"},
-        "log": {"dir": str(tmp_path / "flights")}})
-    (tmp_path / "uav1.toml").write_text(describe(cfg))
-    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
-                    f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}", "--natnet",
-                    f"127.0.0.1:{p['natnet']}:{p['data']}", "--signing-key", key.hex(),
-                    "--truth", str(tmp_path / "truth.csv")], tmp_path / "plant.log")
-    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
-                   str(tmp_path / "uav1.toml")], tmp_path / "companion.log")
-    try:
+    with solo(tmp_path, {"link": {"signing_key": str(key_file)},
+                         "zenoh": {"enabled": True, "listen": f"tcp/127.0.0.1:{zenoh_port}"}},
+              ("--signing-key", key.hex())) as v:
         time.sleep(15.0)  # following, on signed setpoints
-        assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
-        ports = open_ports(comp.pid)
+        assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+        ports = open_ports(v.companion.pid)
         # Forced disarms at the autopilot's port, as an intruder on the network would.
         now = int((time.time() - 1420070400) * 100_000)  # 10 us since 2015 (signing epoch)
         forged = {"unsigned": _disarm(mavlink.MAVLink(None, 1, 191)),
@@ -100,24 +87,21 @@ def test_signed_flight_ignores_forged_commands_and_listens_only_where_configured
                   "replayed (10 s old)": _disarm(_signed(key, now - 1_000_000))}
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             for frame in forged.values():
-                s.sendto(frame, ("127.0.0.1", p["local"]))
+                s.sendto(frame, ("127.0.0.1", v.ports["local"]))
         t_forged = time.monotonic()
         time.sleep(7.0)
-        assert comp.poll() is None
-    finally:
-        _stop(comp, 40.0)
-        _stop(plant, 10.0)
+        assert v.companion.poll() is None
     # Only what the configuration names: the MAVLink port, the zenoh listener, and the
     # NatNet client's socket on mocap.local (unicast frames come back to it).
-    expected = {("udp", "127.0.0.1", p["mavlink"]), ("tcp", "127.0.0.1", zenoh_port)}
-    natnet = {x for x in ports - expected if x[0] == "udp" and x[1] == cfg.mocap.local}
+    expected = {("udp", "127.0.0.1", v.ports["mavlink"]), ("tcp", "127.0.0.1", zenoh_port)}
+    natnet = {x for x in ports - expected if x[0] == "udp" and x[1] == "127.0.0.1"}  # mocap.local
     print(f"open ports of the service: {sorted(ports)}")
     assert len(natnet) == 1 and ports == expected | natnet, sorted(ports)
     # Signing: the flight went on, armed and airborne, through the forged disarms.
     rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
     w = (rec.t > t_forged) & (rec.t < t_forged + 6.0)
     assert set(rec.mode[w]) == {"follow"}
-    truth = read_truth(tmp_path / "truth.csv")
+    truth = read_truth(v.truth)
     tw = truth.t + _clock_offset(truth, rec, 0.0)
     tw = (tw > t_forged) & (tw < t_forged + 6.0)
     assert tw.sum() > 500 and truth.armed[tw].all() and not truth.landed[tw].any()
