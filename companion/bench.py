@@ -11,6 +11,8 @@
   the latency from a mocap pose's arrival to the first setpoint sent after it.
   Goal: p99 period jitter <= 1 ms.
 * soak: a 30-minute lockstep flight: memory and speed trends, tracking per 30 s.
+* soak-realtime: a 10-minute flight of the service process on the plant process over
+  UDP: the service's memory, its control rate and its logs' growth per 30 s (trends).
 * fleet: N vehicles as real processes on loopback with a zenoh router
   (companion.loopback): missed control ticks and zenoh state samples lost.
 """
@@ -135,6 +137,9 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
 def measure(quick: bool = False, what: str = "tick") -> dict:
     if what == "soak":
         return {"quick": quick, "goals": GOALS, **measure_soak(2.0 if quick else 30.0)}
+    if what == "soak_realtime":
+        return {"quick": quick, "goals": GOALS,
+                **measure_soak_realtime(0.5 if quick else 10.0, 10.0 if quick else 30.0)}
     if what == "fleet":
         return {"what": "fleet", "quick": quick, "goals": GOALS,
                 **measure_fleet(3 if quick else 10, 10.0 if quick else 20.0)}
@@ -155,6 +160,21 @@ def format_table(f: dict) -> str:
             f"  wall per 30 s of flight {f['wall_s_per_30s_first']:.2f} -> "
             f"{f['wall_s_per_30s_last']:.2f} s (slope {f['wall_slope_s_per_min']:+.4f} s/min)",
             f"  radial RMS per 30 s: first {f['radial_rms_mm_first']:.2f} mm, last "
+            f"{f['radial_rms_mm_last']:.2f} mm, worst {f['radial_rms_mm_max']:.2f} mm",
+            f"  failsafes: {f['failsafes'] or 'none'}"])
+    if f["what"] == "soak_realtime":
+        return "\n".join([
+            f"real-time soak: {f['minutes']:.1f} min of the limit cycle, service and plant "
+            f"processes over UDP, {f['rate_hz']:.0f} Hz control ({f['chunk_s']:.0f} s chunks)",
+            f"  service resident memory {f['rss_mb_first']:.1f} -> {f['rss_mb_last']:.1f} MB "
+            f"(slope {f['rss_slope_mb_per_min']:+.3f} MB/min; second half "
+            f"{f['rss_slope_second_half_mb_per_min']:+.3f} MB/min)",
+            f"  control rate {f['tick_hz_first']:.1f} -> {f['tick_hz_last']:.1f} Hz (slope "
+            f"{f['tick_hz_slope_per_min']:+.3f} Hz/min, lowest chunk {f['tick_hz_min']:.1f})",
+            f"  logs {f['log_mb']:.1f} MB: {f['log_kb_per_min']:.0f} kB/min, "
+            f"{f['log_bytes_per_tick_first']:.0f} -> {f['log_bytes_per_tick_last']:.0f} bytes "
+            f"per tick (flight log + tlog)",
+            f"  radial RMS per chunk: first {f['radial_rms_mm_first']:.2f} mm, last "
             f"{f['radial_rms_mm_last']:.2f} mm, worst {f['radial_rms_mm_max']:.2f} mm",
             f"  failsafes: {f['failsafes'] or 'none'}"])
     if f["what"] == "fleet":
@@ -253,8 +273,8 @@ def measure_fleet(n: int, seconds: float, rate_hz: float = 100.0) -> dict:
             "state_loss_max": float(np.max(lost)) if lost else float("nan")}
 
 
-def _rss_mb() -> float:
-    with open("/proc/self/statm") as f:
+def _rss_mb(pid: int | str = "self") -> float:
+    with open(f"/proc/{pid}/statm") as f:
         return int(f.read().split()[1]) * 4096 / 1e6  # resident pages
 
 
@@ -286,3 +306,64 @@ def measure_soak(minutes: float) -> dict:
             "radial_rms_mm_first": err[0] * 1e3, "radial_rms_mm_last": err[-1] * 1e3,
             "radial_rms_mm_max": max(err) * 1e3,
             "failsafes": [t.reason for t in sim.core.supervisor.transitions if t.failsafe]}
+
+
+def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float = 200.0) -> dict:
+    """The service as a real process flying the plant process (companion.loopback.solo)
+    for ``minutes`` of the limit cycle after take-off and entry, in chunks of chunk_s: the
+    service's resident memory and its logs' size at each chunk's end, then from the
+    flight log the ticks per chunk (the control rate: a drift shows as a slope) and from
+    the plant's truth the radial error per chunk. Bytes per tick stay flat if the logs
+    hold what they should and nothing else grows."""
+    import tempfile
+    from pathlib import Path
+
+    from companion.demo import _clock_offset, read_truth
+    from companion.flightlog import read_flight
+    from companion.loopback import solo
+    from fields.paper import CENTRE
+
+    chunks = max(2, int(round(minutes * 60.0 / chunk_s)))
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        with solo(folder, {"control": {"rate_hz": rate_hz}}) as v:
+            def mark() -> tuple[float, float, int]:  # (monotonic s, service RSS MB, log bytes)
+                size = sum(p.stat().st_size for p in v.flights.rglob("*") if p.is_file())
+                return time.monotonic(), _rss_mb(v.companion.pid), size
+
+            time.sleep(15.0)  # take-off, entry, on the cycle
+            marks = [mark()]
+            for _ in range(chunks):
+                time.sleep(chunk_s)
+                marks.append(mark())
+            if v.companion.poll() is not None:
+                raise RuntimeError((folder / "companion.log").read_text()[-2000:])
+        rec = read_flight(next(v.flights.glob("uav1-*")))
+        truth = read_truth(v.truth)
+    t_plant0 = _clock_offset(truth, rec, 0.0)
+    hz, per_tick, err = [], [], []
+    for (ta, _, sa), (tb, _, sb) in zip(marks, marks[1:]):
+        n = int(np.count_nonzero((rec.t >= ta) & (rec.t < tb)))
+        hz.append(n / (tb - ta))
+        per_tick.append((sb - sa) / max(n, 1))
+        w = (truth.t + t_plant0 >= ta) & (truth.t + t_plant0 < tb)
+        rad = np.hypot(truth.position[w, 0] - CENTRE[0], truth.position[w, 1] - CENTRE[1]) - 1.0
+        err.append(float(np.sqrt(np.mean(rad ** 2))) if w.any() else float("nan"))
+    m = np.array([t for t, _, _ in marks]) - marks[0][0]
+    m /= 60.0
+    rss = [r for _, r, _ in marks]
+    return {"what": "soak_realtime", "minutes": float(m[-1]), "chunk_s": chunk_s,
+            "rate_hz": rate_hz, "rss_mb_first": rss[0], "rss_mb_last": rss[-1],
+            "rss_slope_mb_per_min": float(np.polyfit(m, rss, 1)[0]),
+            "rss_slope_second_half_mb_per_min": float(np.polyfit(m[len(m) // 2:],
+                                                                 rss[len(m) // 2:], 1)[0]),
+            "rss_mb": rss, "tick_hz": hz, "radial_rms_mm": [e * 1e3 for e in err],
+            "tick_hz_first": hz[0], "tick_hz_last": hz[-1], "tick_hz_min": min(hz),
+            "tick_hz_slope_per_min": float(np.polyfit(m[1:], hz, 1)[0]),
+            "log_mb": marks[-1][2] / 1e6,
+            "log_kb_per_min": (marks[-1][2] - marks[0][2]) / 1e3 / m[-1],
+            "log_bytes_per_tick_first": per_tick[0], "log_bytes_per_tick_last": per_tick[-1],
+            "radial_rms_mm_first": err[0] * 1e3, "radial_rms_mm_last": err[-1] * 1e3,
+            "radial_rms_mm_max": float(np.nanmax(err)) * 1e3,
+            "failsafes": [e.text for e in rec.events
+                          if e.kind == "transition" and e.fields.get("failsafe")]}

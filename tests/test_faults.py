@@ -2,7 +2,10 @@
 safe behaviour asserted; and bounded fuzzing of configuration input."""
 from __future__ import annotations
 
+import math
+import random
 import signal
+import socket
 import sys
 import time
 
@@ -83,7 +86,6 @@ class _Relay:
     (both directions) while the mocap keeps streaming: a radio dropping out."""
 
     def __init__(self, companion_port: int) -> None:
-        import socket
         import threading
 
         self.to_companion = ("127.0.0.1", companion_port)
@@ -98,7 +100,7 @@ class _Relay:
         self.cut = False
         self.loss = self.duplicate = self.reorder = 0.0  # probabilities per datagram
         self.dropped = self.duplicated = self.reordered = 0
-        self._rng = __import__("random").Random(7)
+        self._rng = random.Random(7)
         self._held = {True: None, False: None}
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._pump, args=(self.a, True), daemon=True),
@@ -107,8 +109,6 @@ class _Relay:
             t.start()
 
     def _pump(self, sock, from_plant: bool) -> None:
-        import socket
-
         while not self._stop.is_set():
             try:
                 data, addr = sock.recvfrom(65536)
@@ -184,7 +184,8 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_
     vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
     assert np.max(vz) < 1.0  # m/s down, at most: no fall
     plant_log = (tmp_path / "plant.log").read_text()
-    print(f"dropped {relay.dropped} MAVLink datagrams; after the long cut: {after[0][2]!r}; "
+    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; "
+          f"dropped {relay.dropped} MAVLink datagrams; after the long cut: {after[0][2]!r}; "
           f"max descent {np.max(vz):.2f} m/s")
     assert "AUTO.LAND" in plant_log or "AUTO.LOITER" in plant_log or "Hold" in plant_log
 
@@ -195,10 +196,6 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
     multicast group at 5x the frame rate with NaN and denormalised quaternions, a wrong
     rigid-body id, single 1 m jumps, a frozen (repeated) frame and absurd timestamps.
     The flight goes on in the field, no failsafe, each kind counted."""
-    import math
-    import random
-    import socket
-
     from companion.demo import _clock_offset
     from fields.paper import CENTRE
     from sitl_plant.natnet import MocapFrame, RigidBodySample, encode_frame, ned_to_motive
@@ -257,7 +254,8 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
     t_plant0 = _clock_offset(truth, rec, 0.0)
     w = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t1)
     rad = np.hypot(truth.position[w, 0] - CENTRE[0], truth.position[w, 1] - CENTRE[1]) - 1.0
-    print(f"radial error during the flood: RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, "
+    print(f"longest flight-log gap {_log_gap(rec, t0, t1) * 1e3:.1f} ms; "
+          f"radial error during the flood: RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, "
           f"max {np.abs(rad).max() * 1e3:.1f} mm")
     assert np.abs(rad).max() < 0.05
 
@@ -292,7 +290,8 @@ def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path)
     t_plant0 = _clock_offset(truth, rec, 0.0)
     w = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t1)
     rad = np.hypot(truth.position[w, 0] - CENTRE[0], truth.position[w, 1] - CENTRE[1]) - 1.0
-    print(f"lossy link: {relay.dropped} lost, {relay.duplicated} duplicated, {relay.reordered} "
+    print(f"longest flight-log gap {_log_gap(rec, t0, t1) * 1e3:.1f} ms; "
+          f"lossy link: {relay.dropped} lost, {relay.duplicated} duplicated, {relay.reordered} "
           f"reordered; radial RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, max "
           f"{np.abs(rad).max() * 1e3:.1f} mm")
     assert np.abs(rad).max() < 0.05
@@ -320,7 +319,8 @@ def test_dropped_frames_and_100ms_bursts_are_flown_through(tmp_path):
     assert rec.est_age[follow].max() > 0.09  # bursts did happen while following
     late = truth.t > truth.t[-1] - 6.0
     rad = np.hypot(truth.position[late, 0] - CENTRE[0], truth.position[late, 1] - CENTRE[1]) - 1.0
-    print(f"longest pose gap in follow {rec.est_age[follow].max() * 1e3:.0f} ms; radial RMS "
+    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; "
+          f"longest pose gap in follow {rec.est_age[follow].max() * 1e3:.0f} ms; radial RMS "
           f"(last 6 s of truth) {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm")
     assert np.sqrt(np.mean(rad ** 2)) < 0.02
 
@@ -341,6 +341,15 @@ def _transitions_after(rec, t_from: float) -> list[tuple[float, str, str, bool]]
     """(t, new mode, reason, failsafe) of the transitions at or after t_from (rec's clock)."""
     return [(e.t, e.fields.get("new"), e.fields.get("reason", ""), bool(e.fields.get("failsafe")))
             for e in rec.events if e.kind == "transition" and e.t >= t_from]
+
+
+def _log_gap(rec, t0: float = -math.inf, t1: float = math.inf) -> float:
+    """Longest interval (s) between consecutive flight-log ticks in [t0, t1]: the log
+    lost nothing through a fault if it stays near the control period (5 ms)."""
+    t = rec.t[(rec.t >= t0) & (rec.t <= t1)]
+    gap = float(np.diff(t).max())
+    assert gap < 0.05, gap
+    return gap
 
 
 def _descent_and_drift(truth, t_from: float) -> tuple[float, float]:
@@ -373,7 +382,7 @@ def test_one_second_mocap_outage_holds_lands_and_the_estimate_recovers(tmp_path)
     assert descent < 1.0 and drift < 1.0
     assert truth.landed[-1] and not truth.armed[-1]
     assert rec.mode[-1] == "disarmed"
-    print(f"1 s mocap outage: hold after {tr[0][0] - t0 - 18.0:.3f} s, land after "
+    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; 1 s mocap outage: hold after {tr[0][0] - t0 - 18.0:.3f} s, land after "
           f"{tr[1][0] - t0 - 18.0:.3f} s; estimate fresh {recovered * 1e3:.0f} ms after the "
           f"frames return; max horizontal travel from the outage point {drift:.2f} m; max "
           f"descent {descent:.2f} m/s; landed and disarmed")
@@ -394,7 +403,7 @@ def test_permanent_mocap_loss_lands_blind_and_disarms(tmp_path):
     assert descent < 1.0 and drift < 1.5
     assert truth.landed[-1] and not truth.armed[-1]
     down = truth.t[np.nonzero(~truth.armed & (truth.t > 18.0))[0][0]] - 18.0
-    print(f"permanent mocap loss: land after {tr[1][0] - t0 - 18.0:.3f} s, disarmed on the "
+    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; permanent mocap loss: land after {tr[1][0] - t0 - 18.0:.3f} s, disarmed on the "
           f"ground {down:.1f} s after the loss; max horizontal drift {drift:.2f} m; max "
           f"descent {descent:.2f} m/s")
 
@@ -419,6 +428,43 @@ def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(tmp_path)
     assert poses["duplicate"] + poses["out_of_order"] < 5, poses
     tw = (truth.t > 16.0) & (truth.t < 22.0)
     rad = np.hypot(truth.position[tw, 0] - CENTRE[0], truth.position[tw, 1] - CENTRE[1]) - 1.0
-    print(f"mocap clock jumps: poses {poses}; radial max {np.abs(rad).max() * 1e3:.1f} mm, "
+    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; mocap clock jumps: poses {poses}; radial max {np.abs(rad).max() * 1e3:.1f} mm, "
           f"longest pose gap {rec.est_age[w].max() * 1e3:.0f} ms")
     assert np.abs(rad).max() < 0.03
+
+
+@pytest.mark.timeout(120)
+def test_pilot_mode_switch_from_a_ground_station_is_not_fought(tmp_path):
+    """A ground station on the autopilot's port switches it to AUTO.LOITER while the
+    service follows (a pilot taking over): the service yields at once and never asks for
+    offboard again; the autopilot holds the vehicle where it took over."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from companion.demo import _clock_offset
+
+    gcs = mavlink.MAVLink(None, 255, 190)
+    loiter = gcs.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                     1, 4, 3, 0, 0, 0, 0).pack(gcs)  # custom: AUTO (4) LOITER (3)
+    with solo(tmp_path) as v, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        time.sleep(15.0)
+        assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+        s.sendto(loiter, ("127.0.0.1", v.ports["local"]))
+        t_switch = time.monotonic()
+        time.sleep(6.0)
+        assert v.companion.poll() is None
+        plant_log_before_stop = (tmp_path / "plant.log").read_text()
+    rec, truth = read_flight(next(v.flights.glob("uav1-*"))), read_truth(v.truth)
+    tr = _transitions_after(rec, t_switch)
+    assert tr and tr[0][1] == "yielded" and "LOITER" in tr[0][2], tr
+    assert tr[0][0] - t_switch < 1.2  # the mode is seen in the autopilot's 1 Hz HEARTBEAT
+    assert not [x for x in tr[1:] if x[0] < t_switch + 6.0], tr  # nothing until the stop
+    after = plant_log_before_stop.split("Mode AUTO.LOITER")[-1]
+    assert "Mode OFFBOARD" not in after  # the service did not take it back
+    t0 = _clock_offset(truth, rec, 0.0)
+    w = (truth.t + t0 > t_switch + 2.0) & (truth.t + t0 < t_switch + 6.0)
+    held = np.ptp(truth.position[w, :2], axis=0).max()
+    assert held < 0.5 and not truth.landed[w].any()
+    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; "
+          f"pilot switch to AUTO.LOITER: yielded after {(tr[0][0] - t_switch) * 1e3:.0f} ms "
+          f"({tr[0][2]!r}); offboard not requested again; the autopilot held within "
+          f"{held * 1e3:.0f} mm over 4 s")

@@ -16,6 +16,7 @@ TARGETS = {  # name -> (module, options for its measure())
     "loop": ("companion.bench", {"what": "loop"}),
     "fleet": ("companion.bench", {"what": "fleet"}),
     "soak": ("companion.bench", {"what": "soak"}),
+    "soak-realtime": ("companion.bench", {"what": "soak_realtime"}),
 }
 
 

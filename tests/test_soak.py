@@ -1,0 +1,27 @@
+"""Short versions of the soaks (`flatfield bench soak` and `bench soak-realtime` run the
+long ones by hand): regressions in memory, control rate or log growth show in seconds."""
+from __future__ import annotations
+
+import pytest
+
+from companion.bench import measure_soak, measure_soak_realtime
+
+
+def test_lockstep_soak_short():
+    f = measure_soak(1.0)  # two 30 s chunks of the limit cycle
+    assert not f["failsafes"], f["failsafes"]
+    assert f["rss_mb_last"] - f["rss_mb_first"] < 5.0
+    assert f["radial_rms_mm_max"] < 5.0
+
+
+@pytest.mark.timeout(120)
+def test_realtime_soak_short():
+    """The service and plant processes over UDP, 3 chunks of 8 s: the control rate holds
+    in every chunk, the logs grow by the same bytes per tick, nothing fails over."""
+    f = measure_soak_realtime(0.4, chunk_s=8.0)
+    print(f)
+    assert not f["failsafes"], f["failsafes"]
+    assert f["tick_hz_min"] > 0.95 * f["rate_hz"]
+    assert abs(f["log_bytes_per_tick_last"] / f["log_bytes_per_tick_first"] - 1.0) < 0.2
+    assert f["rss_mb_last"] - f["rss_mb_first"] < 10.0
+    assert f["radial_rms_mm_max"] < 20.0
