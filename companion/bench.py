@@ -308,9 +308,11 @@ def measure_soak(minutes: float) -> dict:
             "failsafes": [t.reason for t in sim.core.supervisor.transitions if t.failsafe]}
 
 
-def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float = 200.0) -> dict:
+def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float = 200.0,
+                          settle: float = 15.0) -> dict:
     """The service as a real process flying the plant process (companion.loopback.solo)
-    for ``minutes`` of the limit cycle after take-off and entry, in chunks of chunk_s: the
+    for ``minutes`` of the limit cycle after take-off and entry (``settle`` s after the
+    processes start), in chunks of chunk_s: the
     service's resident memory and its logs' size at each chunk's end, then from the
     flight log the ticks per chunk (the control rate: a drift shows as a slope) and from
     the plant's truth the radial error per chunk. Bytes per tick stay flat if the logs
@@ -331,7 +333,7 @@ def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float 
                 size = sum(p.stat().st_size for p in v.flights.rglob("*") if p.is_file())
                 return time.monotonic(), _rss_mb(v.companion.pid), size
 
-            time.sleep(15.0)  # take-off, entry, on the cycle
+            time.sleep(settle)  # take-off, entry, on the cycle
             marks = [mark()]
             for _ in range(chunks):
                 time.sleep(chunk_s)

@@ -217,7 +217,7 @@ def test_liveliness_seen_and_lost_when_the_vehicle_closes():
                 sub = ground.subscribe_alive(lambda vid, alive: events.append((vid, alive)))
                 assert wait_for(lambda: ("uav2", True) in events)
             assert wait_for(lambda: ("uav2", False) in events)
-            assert ground.alive() == ["uav1"]
+            assert wait_for(lambda: ground.alive() == ["uav1"])  # a query may miss a re-route
             sub.undeclare()
 
 

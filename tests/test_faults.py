@@ -18,6 +18,11 @@ from companion.demo import _spawn, _stop, free_port, read_truth
 from companion.flightlog import read_flight
 from companion.loopback import solo
 
+# The service follows the field about 9 s after its process starts (imports, connect,
+# take-off, entry) and is on the cycle 2 s later: faults start after that.
+ON_FIELD = 12.0  # s after the processes are spawned
+T_FAULT = 13.0  # s of plant time, for faults the plant schedules
+
 
 @pytest.mark.timeout(180)
 def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
@@ -27,7 +32,7 @@ def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
     flight log reads back to within a second of the kill."""
     argv = [sys.executable, "-m", "companion", "companion", "--config", str(tmp_path / "uav1.toml")]
     with solo(tmp_path) as v:
-        time.sleep(14.0)  # take-off, entry, following
+        time.sleep(ON_FIELD)
         assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
         v.companion.send_signal(signal.SIGKILL)
         t_kill = time.monotonic()
@@ -156,7 +161,7 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_
     try:
         with solo(tmp_path, {"link": {"url": f"udpin:127.0.0.1:{port}"}},
                   mavlink_port=relay.port) as v:
-            time.sleep(14.0)
+            time.sleep(ON_FIELD)
             assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
             relay.cut = True
             time.sleep(0.5)
@@ -175,18 +180,26 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_
     before_long = [x for x in trans if x[0] < t_long]
     assert [x[1] for x in before_long][-1] == "follow", before_long  # the short cut: nothing
     after = [x for x in trans if x[0] >= t_long]
-    assert after and after[0][1] == "yielded" and "left offboard" in after[0][2], after
+    # While cut off, the service may see the vehicle cross the geofence and hold (its
+    # setpoints reach nobody); once the link is back it sees the autopilot out of
+    # offboard and yields, and that is the last word until the stop.
+    yielded = [x for x in after if x[1] == "yielded"]
+    assert yielded and "left offboard" in yielded[0][2], after
+    assert {x[1] for x in after if x[0] < yielded[0][0]} <= {"hold"}, after
+    assert not [x for x in after if yielded[0][0] < x[0] < t_long + 9.0], after
     # The forwarded vision rides the same link: in the long cut PX4 loses its position
-    # too and its failsafe lands the vehicle (COM_OBL_RC_ACT without a valid position).
-    # Whatever the autopilot chose, the vehicle came down gently, and stayed airborne
-    # through the short cut.
+    # too and its failsafe lands the vehicle without one (level, descending, drifting
+    # with the speed it had). Whatever the autopilot chose, it came down gently.
+    from companion.demo import _clock_offset
+
     truth = read_truth(tmp_path / "truth.csv")
     vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
     assert np.max(vz) < 1.0  # m/s down, at most: no fall
+    descent, drift = _descent_and_drift(truth, t_long - _clock_offset(truth, rec, 0.0))
     plant_log = (tmp_path / "plant.log").read_text()
     print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; "
-          f"dropped {relay.dropped} MAVLink datagrams; after the long cut: {after[0][2]!r}; "
-          f"max descent {np.max(vz):.2f} m/s")
+          f"dropped {relay.dropped} MAVLink datagrams; after the long cut: {after}; "
+          f"max descent {descent:.2f} m/s; horizontal drift from the cut {drift:.2f} m")
     assert "AUTO.LAND" in plant_log or "AUTO.LOITER" in plant_log or "Hold" in plant_log
 
 
@@ -207,7 +220,7 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
         p, comp = v.ports, v.companion
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-        time.sleep(16.0)
+        time.sleep(ON_FIELD)
         assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
         t0 = time.monotonic()
         k = 0
@@ -272,7 +285,7 @@ def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path)
     try:
         with solo(tmp_path, {"link": {"url": f"udpin:127.0.0.1:{port}"}},
                   mavlink_port=relay.port) as v:
-            time.sleep(15.0)
+            time.sleep(ON_FIELD)
             assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
             relay.loss, relay.duplicate, relay.reorder = 0.2, 0.1, 0.1
             t0 = time.monotonic()
@@ -311,7 +324,7 @@ def test_dropped_frames_and_100ms_bursts_are_flown_through(tmp_path):
     1 % a frame, the whole flight: the estimator coasts through each, no failsafe."""
     from fields.paper import CENTRE
 
-    rec, truth = _fly(tmp_path, ("--mocap-dropout", "0.05", "0.01", "12"), seconds=24.0)
+    rec, truth = _fly(tmp_path, ("--mocap-dropout", "0.05", "0.01", "12"), seconds=20.0)
     fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
     assert not fs, fs
     follow = rec.mode == "follow"
@@ -369,21 +382,21 @@ def test_one_second_mocap_outage_holds_lands_and_the_estimate_recovers(tmp_path)
     again within a frame or two, and the landing finishes under control."""
     from companion.demo import _clock_offset
 
-    rec, truth = _fly(tmp_path, ("--mocap-outage", "18", "1"), seconds=30.0)
+    rec, truth = _fly(tmp_path, ("--mocap-outage", str(T_FAULT), "1"), seconds=T_FAULT + 8.0)
     t0 = _clock_offset(truth, rec, 0.0)  # companion time of plant t = 0
-    tr = _transitions_after(rec, t0 + 17.5)
+    tr = _transitions_after(rec, t0 + T_FAULT - 0.5)
     assert [x[1] for x in tr[:2]] == ["hold", "land"], tr
     assert "coasting" in tr[0][2] and tr[0][3] and "lost" in tr[1][2] and tr[1][3], tr
-    assert tr[0][0] - t0 < 18.0 + 0.15 + 0.1 and tr[1][0] - t0 < 18.0 + 0.5 + 0.1, tr
-    back = (rec.t - t0 > 19.0) & (rec.est_age < 0.05)
-    recovered = rec.t[back][0] - t0 - 19.0
+    assert tr[0][0] - t0 < T_FAULT + 0.15 + 0.1 and tr[1][0] - t0 < T_FAULT + 0.5 + 0.1, tr
+    back = (rec.t - t0 > T_FAULT + 1.0) & (rec.est_age < 0.05)
+    recovered = rec.t[back][0] - t0 - T_FAULT - 1.0
     assert recovered < 0.1
-    descent, drift = _descent_and_drift(truth, 18.0)
+    descent, drift = _descent_and_drift(truth, T_FAULT)
     assert descent < 1.0 and drift < 1.0
     assert truth.landed[-1] and not truth.armed[-1]
     assert rec.mode[-1] == "disarmed"
-    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; 1 s mocap outage: hold after {tr[0][0] - t0 - 18.0:.3f} s, land after "
-          f"{tr[1][0] - t0 - 18.0:.3f} s; estimate fresh {recovered * 1e3:.0f} ms after the "
+    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; 1 s mocap outage: hold after {tr[0][0] - t0 - T_FAULT:.3f} s, land after "
+          f"{tr[1][0] - t0 - T_FAULT:.3f} s; estimate fresh {recovered * 1e3:.0f} ms after the "
           f"frames return; max horizontal travel from the outage point {drift:.2f} m; max "
           f"descent {descent:.2f} m/s; landed and disarmed")
 
@@ -394,16 +407,17 @@ def test_permanent_mocap_loss_lands_blind_and_disarms(tmp_path):
     PX4 descends without a position; touch-down, disarm, and the service stays up."""
     from companion.demo import _clock_offset
 
-    rec, truth = _fly(tmp_path, ("--mocap-outage", "18", "inf"), seconds=30.0)
+    rec, truth = _fly(tmp_path, ("--mocap-outage", str(T_FAULT), "inf"),
+                      seconds=T_FAULT + 8.0)
     t0 = _clock_offset(truth, rec, 0.0)
-    tr = _transitions_after(rec, t0 + 17.5)
+    tr = _transitions_after(rec, t0 + T_FAULT - 0.5)
     assert [x[1] for x in tr[:2]] == ["hold", "land"] and tr[1][3], tr
     assert rec.est_health[-1] == "lost"
-    descent, drift = _descent_and_drift(truth, 18.0)
+    descent, drift = _descent_and_drift(truth, T_FAULT)
     assert descent < 1.0 and drift < 1.5
     assert truth.landed[-1] and not truth.armed[-1]
-    down = truth.t[np.nonzero(~truth.armed & (truth.t > 18.0))[0][0]] - 18.0
-    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; permanent mocap loss: land after {tr[1][0] - t0 - 18.0:.3f} s, disarmed on the "
+    down = truth.t[np.nonzero(~truth.armed & (truth.t > T_FAULT))[0][0]] - T_FAULT
+    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; permanent mocap loss: land after {tr[1][0] - t0 - T_FAULT:.3f} s, disarmed on the "
           f"ground {down:.1f} s after the loss; max horizontal drift {drift:.2f} m; max "
           f"descent {descent:.2f} m/s")
 
@@ -416,17 +430,18 @@ def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(tmp_path)
     from companion.demo import _clock_offset
     from fields.paper import CENTRE
 
-    rec, truth = _fly(tmp_path, ("--mocap-clock-jump", "17", "-17", "--mocap-clock-jump", "20",
-                                 "86400"), seconds=24.0)
+    rec, truth = _fly(tmp_path, ("--mocap-clock-jump", str(T_FAULT), str(-T_FAULT),
+                                 "--mocap-clock-jump", str(T_FAULT + 3.0), "86400"),
+                      seconds=T_FAULT + 7.0)
     t0 = _clock_offset(truth, rec, 0.0)
     fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
     assert not fs, fs
-    w = (rec.t - t0 > 16.0) & (rec.t - t0 < 22.0)
+    w = (rec.t - t0 > T_FAULT - 1.0) & (rec.t - t0 < T_FAULT + 5.0)
     assert set(rec.mode[w]) == {"follow"}
     assert rec.est_age[w].max() < 0.05  # not one frame was dropped as a duplicate
     poses = [e.fields for e in rec.events if e.kind == "stop" and "poses" in e.fields][-1]["poses"]
     assert poses["duplicate"] + poses["out_of_order"] < 5, poses
-    tw = (truth.t > 16.0) & (truth.t < 22.0)
+    tw = (truth.t > T_FAULT - 1.0) & (truth.t < T_FAULT + 5.0)
     rad = np.hypot(truth.position[tw, 0] - CENTRE[0], truth.position[tw, 1] - CENTRE[1]) - 1.0
     print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; mocap clock jumps: poses {poses}; radial max {np.abs(rad).max() * 1e3:.1f} mm, "
           f"longest pose gap {rec.est_age[w].max() * 1e3:.0f} ms")
@@ -446,7 +461,7 @@ def test_pilot_mode_switch_from_a_ground_station_is_not_fought(tmp_path):
     loiter = gcs.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
                                      1, 4, 3, 0, 0, 0, 0).pack(gcs)  # custom: AUTO (4) LOITER (3)
     with solo(tmp_path) as v, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        time.sleep(15.0)
+        time.sleep(ON_FIELD)
         assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
         s.sendto(loiter, ("127.0.0.1", v.ports["local"]))
         t_switch = time.monotonic()

@@ -77,7 +77,7 @@ def test_signed_flight_ignores_forged_commands_and_listens_only_where_configured
     with solo(tmp_path, {"link": {"signing_key": str(key_file)},
                          "zenoh": {"enabled": True, "listen": f"tcp/127.0.0.1:{zenoh_port}"}},
               ("--signing-key", key.hex())) as v:
-        time.sleep(15.0)  # following, on signed setpoints
+        time.sleep(12.0)  # following, on signed setpoints
         assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
         ports = open_ports(v.companion.pid)
         # Forced disarms at the autopilot's port, as an intruder on the network would.

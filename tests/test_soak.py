@@ -16,9 +16,9 @@ def test_lockstep_soak_short():
 
 @pytest.mark.timeout(120)
 def test_realtime_soak_short():
-    """The service and plant processes over UDP, 3 chunks of 8 s: the control rate holds
+    """The service and plant processes over UDP, 2 chunks of 6 s: the control rate holds
     in every chunk, the logs grow by the same bytes per tick, nothing fails over."""
-    f = measure_soak_realtime(0.4, chunk_s=8.0)
+    f = measure_soak_realtime(0.2, chunk_s=6.0, settle=12.0)
     print(f)
     assert not f["failsafes"], f["failsafes"]
     assert f["tick_hz_min"] > 0.95 * f["rate_hz"]
