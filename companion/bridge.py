@@ -32,7 +32,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from companion.config import ZenohConfig
+from companion.config import ZenohConfig, finite_number
 from companion.values import Quat, Vec3
 from companion.zenoh_session import PREFIX, open_session, session_config
 from fields import Box, Certificate, Field, Limits, SpecError, certify, from_spec
@@ -87,7 +87,7 @@ def _num(v: Any, what: str, *, inf_ok: bool = False) -> float:
     """A finite float; with ``inf_ok``, null stands for +inf (an age never seen)."""
     if v is None and inf_ok:
         return math.inf
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+    if not finite_number(v):
         raise MessageError(f"{what}: must be a finite number, got {v!r}"[:120])
     return float(v)
 

@@ -188,6 +188,14 @@ def _show(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
+def finite_number(v: Any) -> bool:
+    """A real number a float can hold: a finite float, or an int (not a bool) within
+    float range (TOML and JSON integers are unbounded; math.isfinite overflows on them)."""
+    if isinstance(v, float):
+        return math.isfinite(v)
+    return isinstance(v, int) and not isinstance(v, bool) and abs(v) < 2 ** 1023
+
+
 def _check(value: Any, default: Any, meta: dict, key: str) -> Any:
     if isinstance(default, bool):
         if not isinstance(value, bool):
@@ -196,7 +204,7 @@ def _check(value: Any, default: Any, meta: dict, key: str) -> Any:
     if isinstance(default, (int, float)):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{key}: must be a number, got {_show(value)}")
-        if not math.isfinite(value):
+        if not finite_number(value):
             raise ConfigError(f"{key}: must be finite, got {_show(value)}")
         for b, ok, text in (("ge", value >= (meta["ge"] or 0), ">="),
                             ("gt", value > (meta["gt"] or 0), ">"),
@@ -218,7 +226,7 @@ def _check(value: Any, default: Any, meta: dict, key: str) -> Any:
             n = len(default) or 3
             raise ConfigError(f"{key}: must be a list of {n} numbers, got {_show(value)}")
         for i, v in enumerate(value):
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if not finite_number(v):
                 raise ConfigError(f"{key}[{i}]: must be a finite number, got {_show(v)}")
         return tuple(float(v) for v in value)
     raise AssertionError(key)
@@ -270,10 +278,10 @@ def load_config(path: str | Path | None) -> Config:
     if path is None:
         return Config()
     try:
-        data = tomllib.loads(Path(path).read_text())
+        data = tomllib.loads(Path(path).read_bytes().decode())  # UTF-8, newlines as written (TOML)
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
+    except (ValueError, RecursionError) as exc:  # TOMLDecodeError, UnicodeDecodeError, 5000 digits
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return config_from_dict(data)
 

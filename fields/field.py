@@ -97,7 +97,7 @@ def _lowered(key: str) -> tuple[Graph, tuple[int, int, int]]:
     g = Graph()
     try:
         v = node.lower(g, (g.var("x"), g.var("y"), g.var("z")))  # type: ignore[attr-defined]
-    except (GraphError, ExpressionError) as exc:
+    except (GraphError, ExpressionError, ArithmeticError) as exc:  # sigma ** 2 over/underflow
         raise SpecError(node.TYPE, str(exc)) from None
     if g.size() > MAX_GRAPH_NODES:
         raise SpecError(node.TYPE, f"too large once expanded: {g.size()} operations "

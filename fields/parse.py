@@ -62,7 +62,7 @@ def parse_expression(text: str, g: Graph, env: dict[str, Expr]) -> Expr:
         raise ExpressionError(f"too large: {count} syntax nodes (max {MAX_NODES})")
     try:
         return _Walker(g, env).walk(tree.body, 0)
-    except GraphError as exc:
+    except (GraphError, ArithmeticError) as exc:  # x / 0: a / c is folded to a * (1 / c)
         raise ExpressionError(str(exc)) from None
 
 

@@ -305,7 +305,7 @@ def _inline(lines: list[str], rets: list[Rep]) -> list[str]:
 
 def _build(src_lines: list[str], args: list[str], rets: list[Rep], backend: str,
            name: str) -> Callable:
-    ns = dict(SCALAR if backend == "scalar" else VECTOR)
+    ns = dict(SCALAR if backend == "scalar" else VECTOR, inf=math.inf, nan=math.nan)  # repr(inf)
     src_lines = _inline(_live(src_lines, rets), rets)
     ret = ", ".join(_atom(r) if r is not None else "0.0" for r in rets)
     body = "\n".join("        " + ln for ln in src_lines)

@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("companion.cli.demo", "a demo flight on the bundled plant, with plots and a summary"),
     "companion": ("companion.cli.companion", "run the flight service for one vehicle"),
     "reproduce": ("companion.cli.reproduce", "the paper's simulations in lockstep: figures and a table"),
+    "fuzz": ("companion.cli.fuzz", "bounded fuzzing of every input surface (NatNet, MAVLink, fields, config, zenoh)"),
 }
 
 
