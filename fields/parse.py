@@ -54,7 +54,8 @@ def parse_expression(text: str, g: Graph, env: dict[str, Expr]) -> Expr:
     try:
         tree = ast.parse(src.strip(), mode="eval")
     except SyntaxError as exc:
-        raise ExpressionError(f"syntax error at column {exc.offset}: {exc.msg}") from None
+        where = f" at column {exc.offset}" if exc.offset is not None else ""
+        raise ExpressionError(f"syntax error{where}: {exc.msg}") from None
     except (RecursionError, MemoryError, ValueError) as exc:
         raise ExpressionError(f"cannot be parsed: {type(exc).__name__}") from None
     count = sum(1 for _ in ast.walk(tree))

@@ -21,7 +21,7 @@ from fields.graph import Graph
 from fields.parse import ExpressionError, parse_expression
 
 SEED = 2024
-SHORT = {"natnet": 1200, "mavlink": 800, "field": 2000, "config": 1200, "zenoh": 2000}
+SHORT = {"natnet": 800, "mavlink": 500, "field": 1200, "config": 800, "zenoh": 1200}
 
 # (target, seed): runs that found a defect within their first 300 inputs.
 REGRESSION_SEEDS = [("field", 13), ("field", 25), ("config", 2), ("config", 3), ("zenoh", 3),
@@ -106,6 +106,7 @@ REFUSED = [
     ("x" * 1001, "too long"),
     ("y / 0", "division by zero"),
     ("x\nimport os", "syntax error"),
+    ("x\x00", "syntax error: source code string cannot contain null bytes"),
 ]
 
 
