@@ -137,24 +137,22 @@ class Supervisor:
             self.go(t, FlightMode.HOLD, f"geofence breach at [{p}]: hold", failsafe=True)
 
     def request(self, t: float, command: str) -> tuple[bool, str]:
-        """An operator command (arm/takeoff, follow, hold, land). Returns (accepted, why)."""
+        """An operator command (arm/takeoff, follow, hold, land). Returns (accepted, why).
+        From YIELDED, land/hold/follow take control back: offboard is asked for again."""
         m = self.mode
-        if command == "land":
-            if m in FLYING or m is FlightMode.YIELDED:
-                self.go(t, FlightMode.LAND, "land commanded")
-                self._engaged = self._engaged or m is FlightMode.YIELDED
-                return True, "landing"
-            return False, f"not flying ({m.value})"
-        if command == "hold":
-            if m in FLYING or m is FlightMode.YIELDED:
-                self.go(t, FlightMode.HOLD, "hold commanded")
-                return True, "holding"
-            return False, f"not flying ({m.value})"
-        if command == "follow":
-            if m in (FlightMode.HOVER, FlightMode.HOLD, FlightMode.YIELDED):
-                self.go(t, FlightMode.ENTRY, "follow commanded")
-                return True, "entering the field"
-            return False, f"cannot follow from {m.value}"
+        if command in ("land", "hold", "follow"):
+            allowed = ((FlightMode.HOVER, FlightMode.HOLD, FlightMode.YIELDED) if command == "follow"
+                       else FLYING + (FlightMode.YIELDED,))
+            if m not in allowed:
+                return False, (f"cannot follow from {m.value}" if command == "follow"
+                               else f"not flying ({m.value})")
+            new, reply = {"land": (FlightMode.LAND, "landing"),
+                          "hold": (FlightMode.HOLD, "holding"),
+                          "follow": (FlightMode.ENTRY, "entering the field")}[command]
+            self.go(t, new, f"{command} commanded")
+            if m is FlightMode.YIELDED:
+                self._engaged = False
+            return True, reply
         if command in ("arm", "takeoff"):
             if m in (FlightMode.PREFLIGHT, FlightMode.DISARMED):
                 self.go(t, FlightMode.PREFLIGHT, f"{command} commanded")

@@ -188,6 +188,32 @@ def test_pilot_takeover_is_not_fought():
     assert sim.plant.telemetry().status.mode_name != "OFFBOARD"  # it stayed with the pilot
 
 
+@pytest.mark.parametrize("command, mode", [("follow", FlightMode.FOLLOW),
+                                           ("hold", FlightMode.HOLD),
+                                           ("land", FlightMode.DISARMED)])
+def test_a_command_after_a_pilot_takeover_takes_control_back(command, mode):
+    """Once yielded, an operator's command is consent to take control back: offboard
+    is asked for again and the command is flown (not yielded straight away)."""
+    from sitl_plant.vehicle import mode_command
+
+    done = []
+
+    def script(sim, t):
+        if abs(t - 9.0) < 1e-4:
+            sim.plant.command(mode_command(3))
+        elif t >= 12.0 and not done:
+            done.append(sim.core.supervisor.mode)
+            assert sim.core.command(t, command)[0]
+
+    sim = LockstepSim(Config(), LC, start=(0.5, 0.0, 0.0))
+    r = sim.run(22.0, on_tick=script)
+    assert done == [FlightMode.YIELDED]
+    after = [t.new for t in r.transitions if t.t > 12.0]
+    assert FlightMode.YIELDED not in after, [t.reason for t in r.transitions]
+    assert r.modes[-1] is mode
+    assert mode is FlightMode.DISARMED or sim.plant.telemetry().status.mode_name == "OFFBOARD"
+
+
 def _switch_steps(blend_time: float, new_spec: dict, at: float = 14.0):
     """Fly the limit cycle, switch to new_spec at `at` s; the largest tick-to-tick step
     of the setpoint thrust and of the commanded thrust direction (deg) around it."""
