@@ -72,7 +72,9 @@ def test_companion_speaks_sd_notify_and_stops_orderly_on_sigterm(tmp_path):
     pings = [t for t, m in messages if m == "WATCHDOG=1"]
     assert len(pings) >= 5
     gaps = [b - a for a, b in zip(pings, pings[1:])]
-    assert min(gaps) > 0.4 and max(gaps) < 1.0
+    # Timed where they arrive, so one late delivery shortens the next gap: count them
+    # over the whole span rather than bound each gap from below.
+    assert len(gaps) <= (pings[-1] - pings[0]) / 0.5 + 1 and max(gaps) < 1.0, gaps
     assert any(m.startswith("STOPPING=1") for m in texts)
     # The orderly stop landed the vehicle and the flight log is complete.
     flight = next((tmp_path / "flights").glob("uav1-*"))
