@@ -150,6 +150,13 @@ def measure(quick: bool = False, what: str = "tick") -> dict:
             **measure_loop(4.0 if quick else 15.0)}
 
 
+def _tracking_lines(f: dict, per: str) -> list[str]:
+    """The soaks' last lines: radial error per chunk, failsafes."""
+    return [f"  radial RMS per {per}: first {f['radial_rms_mm_first']:.2f} mm, last "
+            f"{f['radial_rms_mm_last']:.2f} mm, worst {f['radial_rms_mm_max']:.2f} mm",
+            f"  failsafes: {f['failsafes'] or 'none'}"]
+
+
 def format_table(f: dict) -> str:
     g = f["goals"]
     if f["what"] == "soak":
@@ -159,9 +166,7 @@ def format_table(f: dict) -> str:
             f"(slope {f['rss_slope_mb_per_min']:+.3f} MB/min)",
             f"  wall per 30 s of flight {f['wall_s_per_30s_first']:.2f} -> "
             f"{f['wall_s_per_30s_last']:.2f} s (slope {f['wall_slope_s_per_min']:+.4f} s/min)",
-            f"  radial RMS per 30 s: first {f['radial_rms_mm_first']:.2f} mm, last "
-            f"{f['radial_rms_mm_last']:.2f} mm, worst {f['radial_rms_mm_max']:.2f} mm",
-            f"  failsafes: {f['failsafes'] or 'none'}"])
+            *_tracking_lines(f, "30 s")])
     if f["what"] == "soak_realtime":
         return "\n".join([
             f"real-time soak: {f['minutes']:.1f} min of the limit cycle, service and plant "
@@ -174,9 +179,7 @@ def format_table(f: dict) -> str:
             f"  logs {f['log_mb']:.1f} MB: {f['log_kb_per_min']:.0f} kB/min, "
             f"{f['log_bytes_per_tick_first']:.0f} -> {f['log_bytes_per_tick_last']:.0f} bytes "
             f"per tick (flight log + tlog)",
-            f"  radial RMS per chunk: first {f['radial_rms_mm_first']:.2f} mm, last "
-            f"{f['radial_rms_mm_last']:.2f} mm, worst {f['radial_rms_mm_max']:.2f} mm",
-            f"  failsafes: {f['failsafes'] or 'none'}"])
+            *_tracking_lines(f, "chunk")])
     if f["what"] == "fleet":
         return "\n".join([
             f"fleet on loopback: {f['vehicles']} vehicles at {f['rate_hz']:.0f} Hz, "
@@ -285,7 +288,7 @@ def measure_soak(minutes: float) -> dict:
     import fields
     from companion.config import Config
     from companion.sim import LockstepSim
-    from fields.paper import CENTRE, limit_cycle
+    from fields.paper import limit_cycle, radial_error
 
     sim = LockstepSim(Config(), fields.from_spec(limit_cycle(1.4)), start=(0.5, 0.0, 0.0))
     sim.run(15.0)  # on the cycle
@@ -296,7 +299,7 @@ def measure_soak(minutes: float) -> dict:
         r = sim.run(30.0, truth_hz=20.0)
         wall.append(time.perf_counter() - a)
         rss.append(_rss_mb())
-        rad = np.hypot(r.position[:, 0] - CENTRE[0], r.position[:, 1] - CENTRE[1]) - 1.0
+        rad = radial_error(r.position)
         err.append(float(np.sqrt(np.mean(rad ** 2))))
     m = np.arange(chunks) * 0.5  # minutes of flight
     return {"what": "soak", "minutes": chunks * 0.5, "rss_mb_first": rss[0], "rss_mb_last": rss[-1],
@@ -323,7 +326,7 @@ def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float 
     from companion.demo import _clock_offset, read_truth
     from companion.flightlog import read_flight
     from companion.loopback import solo
-    from fields.paper import CENTRE
+    from fields.paper import radial_error
 
     chunks = max(2, int(round(minutes * 60.0 / chunk_s)))
     with tempfile.TemporaryDirectory() as tmp:
@@ -349,7 +352,7 @@ def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float 
         hz.append(n / (tb - ta))
         per_tick.append((sb - sa) / max(n, 1))
         w = (truth.t + t_plant0 >= ta) & (truth.t + t_plant0 < tb)
-        rad = np.hypot(truth.position[w, 0] - CENTRE[0], truth.position[w, 1] - CENTRE[1]) - 1.0
+        rad = radial_error(truth.position[w])
         err.append(float(np.sqrt(np.mean(rad ** 2))) if w.any() else float("nan"))
     m = np.array([t for t, _, _ in marks]) - marks[0][0]
     m /= 60.0

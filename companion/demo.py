@@ -306,7 +306,7 @@ def summarise(opts: DemoOptions, out: Path, truth_path: Path, tl: Timeline, plan
             end = t_push if t_push is not None else truth.t[-1]
             c = paper.CENTRE
             w = (truth.t >= t_follow) & (truth.t < end)
-            rad = np.hypot(truth.position[:, 0] - c[0], truth.position[:, 1] - c[1]) - 1.0
+            rad = paper.radial_error(truth.position)
             alt = truth.position[:, 2] - c[2]
             ok = (np.abs(rad) < CONVERGED) & (np.abs(alt) < CONVERGED)
             bad = np.nonzero(w & ~ok)[0]
@@ -341,7 +341,7 @@ def figures(opts: DemoOptions, out: Path, truth_path: Path, tl: Timeline, plant_
     fig.savefig(out / "trajectory_3d.png", dpi=110)
     plt.close(fig)
 
-    rad = np.hypot(truth.position[:, 0] - c[0], truth.position[:, 1] - c[1]) - 1.0
+    rad = paper.radial_error(truth.position)
     b3z = 1 - 2 * (truth.q[:, 1] ** 2 + truth.q[:, 2] ** 2)
     series = {"radial error, mm": {"|x-c| - 1 (truth)": rad * 1e3},
               "altitude -z, m": {"truth": -truth.position[:, 2], "field": np.full_like(rad, -c[2])},

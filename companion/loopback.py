@@ -2,16 +2,15 @@
 zenoh router process, every part as it runs in the field, on 127.0.0.1; and a single
 vehicle without zenoh (:func:`solo`: one plant process, one companion process).
 
-Used by the fleet and fault tests, `flatfield bench fleet` and `bench soak-realtime`. Vehicle i (from 0) is the plant's
-sysid 1 + i, starting at (0, i, 0) m NED (the plant's 1 m spacing), MAVLink on base
-port + i, mocap rigid body 1 + i; its companion is ``uav{i+1}``, a zenoh client of the
-router.
+Used by the fleet and fault tests, `flatfield bench fleet` and `bench soak-realtime`.
+In a fleet, vehicle i (from 0) is the plant's sysid 1 + i, starting at (0, i, 0) m NED
+(the plant's 1 m spacing), MAVLink on base port + i, mocap rigid body 1 + i; its
+companion is ``uav{i+1}``, a zenoh client of the router.
 """
 from __future__ import annotations
 
 import contextlib
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -79,11 +78,9 @@ def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dic
             s.bind(("127.0.0.1", 0))
         natnet, data, router_port = a.getsockname()[1], b.getsockname()[1], c.getsockname()[1]
     f = Fleet(folder, f"tcp/127.0.0.1:{router_port}")
-    env = dict(os.environ, MPLBACKEND="Agg", PYTHONUNBUFFERED="1")
 
     def spawn(name: str, argv: list[str]) -> None:
-        f.procs[name] = subprocess.Popen(argv, env=env, stdout=open(folder / f"{name}.log", "w"),
-                                         stderr=subprocess.STDOUT)
+        f.procs[name] = _spawn(argv, folder / f"{name}.log")
 
     try:
         spawn("router", [sys.executable, "-m", "companion", "router", "--listen", f.router])

@@ -138,9 +138,7 @@ def flights(seed: int, speeds) -> list[Flight]:
 
 
 def _radial(f: Flown) -> tuple[np.ndarray, np.ndarray]:
-    c = paper.CENTRE
-    return (np.hypot(f.position[:, 0] - c[0], f.position[:, 1] - c[1]) - 1.0,
-            f.position[:, 2] - c[2])
+    return paper.radial_error(f.position), f.position[:, 2] - paper.CENTRE[2]
 
 
 def limit_cycle_figures(f: Flown) -> dict:

@@ -6,16 +6,26 @@ to the centre [0.9, 1.5, -0.5] as in Figs. 4-8 and held at that altitude by an
 """
 from __future__ import annotations
 
+import numpy as np
+
 CENTRE = (0.9, 1.5, -0.5)
+RADIUS = 1.0  # m: the limit cycle's circle (eq. 12's unit circle)
 ALTITUDE_HOLD = {"type": "altitude_hold", "z": CENTRE[2], "gain": 1.5}
 
 
 def limit_cycle(speed: float = 1.4) -> dict:
     """Eq. (12) translated to CENTRE: the unit circle, flown at ``speed`` (hardware: 1.4 m/s)."""
     return {"type": "sum", "terms": [
-        {"type": "limit_cycle", "center": list(CENTRE), "radius": 1.0, "speed": speed,
+        {"type": "limit_cycle", "center": list(CENTRE), "radius": RADIUS, "speed": speed,
          "gain": 0.5, "direction": 1},
         ALTITUDE_HOLD]}
+
+
+def radial_error(position) -> np.ndarray:
+    """Horizontal distance (m) of NED positions (..., 3) from the limit cycle's circle
+    (RADIUS about CENTRE): positive outside, negative inside."""
+    p = np.asarray(position, dtype=float)
+    return np.hypot(p[..., 0] - CENTRE[0], p[..., 1] - CENTRE[1]) - RADIUS
 
 
 def log_spiral(b: float = 0.2, rate: float = 1.0) -> dict:

@@ -2,6 +2,7 @@
 safe behaviour asserted; and bounded fuzzing of configuration input."""
 from __future__ import annotations
 
+import contextlib
 import math
 import random
 import signal
@@ -24,6 +25,12 @@ ON_FIELD = 12.0  # s after the processes are spawned
 T_FAULT = 13.0  # s of plant time, for faults the plant schedules
 
 
+def _on_field(v) -> None:
+    """Wait until the service of `v` (a loopback.Solo) follows the field, still running."""
+    time.sleep(ON_FIELD)
+    assert v.companion.poll() is None, (v.folder / "companion.log").read_text()[-2000:]
+
+
 @pytest.mark.timeout(180)
 def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
     """The service is killed (SIGKILL: no clean-up) while following; the autopilot runs
@@ -32,8 +39,7 @@ def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
     flight log reads back to within a second of the kill."""
     argv = [sys.executable, "-m", "companion", "companion", "--config", str(tmp_path / "uav1.toml")]
     with solo(tmp_path) as v:
-        time.sleep(ON_FIELD)
-        assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+        _on_field(v)
         v.companion.send_signal(signal.SIGKILL)
         t_kill = time.monotonic()
         v.companion.wait(10)
@@ -151,29 +157,36 @@ class _Relay:
         self.b.close()
 
 
-@pytest.mark.timeout(180)
-def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_path):
-    """0.5 s without MAVLink: below PX4's COM_OF_LOSS_T (1 s), flight goes on in the
-    field. 5 s: the autopilot's offboard-loss failsafe holds the vehicle; when the link
-    comes back the service sees it out of offboard and yields -- it does not fight."""
+@contextlib.contextmanager
+def _relayed(tmp_path):
+    """A solo flight with a :class:`_Relay` in front of the service's MAVLink port, on
+    the field; yields (the Solo, the relay)."""
     port = free_port()
     relay = _Relay(port)
     try:
         with solo(tmp_path, {"link": {"url": f"udpin:127.0.0.1:{port}"}},
                   mavlink_port=relay.port) as v:
-            time.sleep(ON_FIELD)
-            assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
-            relay.cut = True
-            time.sleep(0.5)
-            relay.cut = False
-            time.sleep(5.0)
-            relay.cut = True
-            t_long = time.monotonic()
-            time.sleep(5.0)
-            relay.cut = False
-            time.sleep(4.0)
+            _on_field(v)
+            yield v, relay
     finally:
         relay.close()
+
+
+@pytest.mark.timeout(180)
+def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_path):
+    """0.5 s without MAVLink: below PX4's COM_OF_LOSS_T (1 s), flight goes on in the
+    field. 5 s: the autopilot's offboard-loss failsafe holds the vehicle; when the link
+    comes back the service sees it out of offboard and yields -- it does not fight."""
+    with _relayed(tmp_path) as (_, relay):
+        relay.cut = True
+        time.sleep(0.5)
+        relay.cut = False
+        time.sleep(5.0)
+        relay.cut = True
+        t_long = time.monotonic()
+        time.sleep(5.0)
+        relay.cut = False
+        time.sleep(4.0)
     rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
     trans = [(e.t, e.fields.get("new"), e.fields.get("reason", "")) for e in rec.events
              if e.kind == "transition"]
@@ -210,7 +223,7 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
     rigid-body id, single 1 m jumps, a frozen (repeated) frame and absurd timestamps.
     The flight goes on in the field, no failsafe, each kind counted."""
     from companion.demo import _clock_offset
-    from fields.paper import CENTRE
+    from fields.paper import CENTRE, RADIUS, radial_error
     from sitl_plant.natnet import MocapFrame, RigidBodySample, encode_frame, ned_to_motive
 
     group = f"239.255.{random.randint(1, 250)}.{random.randint(1, 250)}"
@@ -220,11 +233,10 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
         p, comp = v.ports, v.companion
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-        time.sleep(ON_FIELD)
-        assert comp.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+        _on_field(v)
         t0 = time.monotonic()
         k = 0
-        on_circle = (CENTRE[0] + 1.0, CENTRE[1], CENTRE[2])
+        on_circle = (CENTRE[0] + RADIUS, CENTRE[1], CENTRE[2])
         while time.monotonic() - t0 < 4.0:
             k += 1
             # Single 1 m jumps 10 times a second; the rest a flood of the other kinds.
@@ -266,7 +278,7 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
     truth = read_truth(tmp_path / "truth.csv")
     t_plant0 = _clock_offset(truth, rec, 0.0)
     w = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t1)
-    rad = np.hypot(truth.position[w, 0] - CENTRE[0], truth.position[w, 1] - CENTRE[1]) - 1.0
+    rad = radial_error(truth.position[w])
     print(f"longest flight-log gap {_log_gap(rec, t0, t1) * 1e3:.1f} ms; "
           f"radial error during the flood: RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, "
           f"max {np.abs(rad).max() * 1e3:.1f} mm")
@@ -278,23 +290,15 @@ def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path)
     """20 % of MAVLink datagrams lost each way, 10 % duplicated, 10 % reordered, for 8 s
     while following: no failsafe, still following, tracking held (truth)."""
     from companion.demo import _clock_offset
-    from fields.paper import CENTRE
+    from fields.paper import radial_error
 
-    port = free_port()
-    relay = _Relay(port)
-    try:
-        with solo(tmp_path, {"link": {"url": f"udpin:127.0.0.1:{port}"}},
-                  mavlink_port=relay.port) as v:
-            time.sleep(ON_FIELD)
-            assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
-            relay.loss, relay.duplicate, relay.reorder = 0.2, 0.1, 0.1
-            t0 = time.monotonic()
-            time.sleep(8.0)
-            t1 = time.monotonic()
-            relay.loss = relay.duplicate = relay.reorder = 0.0
-            time.sleep(1.0)
-    finally:
-        relay.close()
+    with _relayed(tmp_path) as (_, relay):
+        relay.loss, relay.duplicate, relay.reorder = 0.2, 0.1, 0.1
+        t0 = time.monotonic()
+        time.sleep(8.0)
+        t1 = time.monotonic()
+        relay.loss = relay.duplicate = relay.reorder = 0.0
+        time.sleep(1.0)
     rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
     fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
     assert not fs, fs
@@ -302,7 +306,7 @@ def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path)
     truth = read_truth(tmp_path / "truth.csv")
     t_plant0 = _clock_offset(truth, rec, 0.0)
     w = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t1)
-    rad = np.hypot(truth.position[w, 0] - CENTRE[0], truth.position[w, 1] - CENTRE[1]) - 1.0
+    rad = radial_error(truth.position[w])
     print(f"longest flight-log gap {_log_gap(rec, t0, t1) * 1e3:.1f} ms; "
           f"lossy link: {relay.dropped} lost, {relay.duplicated} duplicated, {relay.reordered} "
           f"reordered; radial RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, max "
@@ -322,7 +326,7 @@ def _fly(tmp_path, plant_args=(), mocap=None, seconds=20.0):
 def test_dropped_frames_and_100ms_bursts_are_flown_through(tmp_path):
     """5 % of mocap frames dropped singly plus bursts of 12 frames (100 ms) starting at
     1 % a frame, the whole flight: the estimator coasts through each, no failsafe."""
-    from fields.paper import CENTRE
+    from fields.paper import radial_error
 
     rec, truth = _fly(tmp_path, ("--mocap-dropout", "0.05", "0.01", "12"), seconds=20.0)
     fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
@@ -331,7 +335,7 @@ def test_dropped_frames_and_100ms_bursts_are_flown_through(tmp_path):
     assert follow.sum() > 200 * 8  # >= 8 s following at 200 Hz
     assert rec.est_age[follow].max() > 0.09  # bursts did happen while following
     late = truth.t > truth.t[-1] - 6.0
-    rad = np.hypot(truth.position[late, 0] - CENTRE[0], truth.position[late, 1] - CENTRE[1]) - 1.0
+    rad = radial_error(truth.position[late])
     print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; "
           f"longest pose gap in follow {rec.est_age[follow].max() * 1e3:.0f} ms; radial RMS "
           f"(last 6 s of truth) {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm")
@@ -428,7 +432,7 @@ def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(tmp_path)
     clock stepped a day forward, while following: poses are timed by arrival, so the
     flight goes on, no failsafe, no pose lost to either."""
     from companion.demo import _clock_offset
-    from fields.paper import CENTRE
+    from fields.paper import radial_error
 
     rec, truth = _fly(tmp_path, ("--mocap-clock-jump", str(T_FAULT), str(-T_FAULT),
                                  "--mocap-clock-jump", str(T_FAULT + 3.0), "86400"),
@@ -442,7 +446,7 @@ def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(tmp_path)
     poses = [e.fields for e in rec.events if e.kind == "stop" and "poses" in e.fields][-1]["poses"]
     assert poses["duplicate"] + poses["out_of_order"] < 5, poses
     tw = (truth.t > T_FAULT - 1.0) & (truth.t < T_FAULT + 5.0)
-    rad = np.hypot(truth.position[tw, 0] - CENTRE[0], truth.position[tw, 1] - CENTRE[1]) - 1.0
+    rad = radial_error(truth.position[tw])
     print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; mocap clock jumps: poses {poses}; radial max {np.abs(rad).max() * 1e3:.1f} mm, "
           f"longest pose gap {rec.est_age[w].max() * 1e3:.0f} ms")
     assert np.abs(rad).max() < 0.03
@@ -461,8 +465,7 @@ def test_pilot_mode_switch_from_a_ground_station_is_not_fought(tmp_path):
     loiter = gcs.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
                                      1, 4, 3, 0, 0, 0, 0).pack(gcs)  # custom: AUTO (4) LOITER (3)
     with solo(tmp_path) as v, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        time.sleep(ON_FIELD)
-        assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+        _on_field(v)
         s.sendto(loiter, ("127.0.0.1", v.ports["local"]))
         t_switch = time.monotonic()
         time.sleep(6.0)

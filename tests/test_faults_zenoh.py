@@ -9,18 +9,17 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import threading
 import time
 
 import numpy as np
 import pytest
 
 from companion.config import ZenohConfig
-from companion.demo import _clock_offset, read_truth
+from companion.demo import _clock_offset, _spawn, read_truth
 from companion.flightlog import read_flight
 from companion.ground import GroundStation
 from companion.loopback import fleet
-from fields.paper import CENTRE, limit_cycle
+from fields.paper import limit_cycle, radial_error
 
 ARENA = ((-0.2, 0.4, -1.0), (2.0, 2.6, -0.2))  # field.region (the paper's arena)
 
@@ -64,8 +63,7 @@ def test_autopilot_restarted_mid_flight_is_not_flown_until_commanded(tmp_path):
             t_kill = time.monotonic()
             time.sleep(2.0)
             argv[argv.index("--truth") + 1] = str(tmp_path / "truth2.csv")
-            f.procs["plant"] = subprocess.Popen(argv, stdout=open(tmp_path / "plant2.log", "w"),
-                                                stderr=subprocess.STDOUT)
+            f.procs["plant"] = _spawn(argv, tmp_path / "plant2.log")
             t_disarmed = _wait_mode(got, "disarmed", 15.0)
             time.sleep(5.0)  # does anything arm it meanwhile?
             assert got[-1][2] == "disarmed"
@@ -203,7 +201,7 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
     truth = read_truth(tmp_path / "truth.csv")
     t_plant0 = _clock_offset(truth, rec, 0.0)
     tw = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t_answered)
-    rad = np.hypot(truth.position[tw, 0] - CENTRE[0], truth.position[tw, 1] - CENTRE[1]) - 1.0
+    rad = radial_error(truth.position[tw])
     assert np.abs(rad).max() < 0.1
     slow_n = int(out.split()[-1])
     print(f"field flood: {len(answers)} requests in {t1 - t0:.1f} s -> {len(accepted)} accepted "
