@@ -29,11 +29,11 @@ from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from companion.autopilot import Flavour, flavour
+from companion.flight.autopilot import Flavour, flavour
 from companion.config import Config
-from companion.core import FlightCore, limits_of
-from companion.supervisor import FLYING
-from companion.values import Health, MocapPose, Transition
+from companion.flight.core import FlightCore, limits_of
+from companion.flight.supervisor import FLYING
+from companion.flight.values import Health, MocapPose, Transition
 from fields.certification import Box, certify
 from fields.field import Field
 from fields.flatness import YawMode
@@ -135,9 +135,9 @@ class CompanionService:
 
     # -- start-up ---------------------------------------------------------------------
     async def _open(self) -> None:
-        from companion.flightlog import FlightLog
-        from companion.link import MavlinkLink
-        from companion.preflight import preflight
+        from companion.adapters.flightlog import FlightLog
+        from companion.adapters.link import MavlinkLink
+        from companion.adapters.preflight import preflight
 
         cfg = self.cfg
         if self.field is None:
@@ -180,11 +180,11 @@ class CompanionService:
 
     async def _open_mocap(self) -> None:
         if self.cfg.mocap.source == "natnet":
-            from companion.mocap import NatNetReceiver
+            from companion.adapters.natnet import NatNetReceiver
 
             self.mocap = NatNetReceiver(self.cfg.mocap, self._on_pose, clock=self.clock)
         else:
-            from companion.zenoh_pose import ZenohPoseReceiver
+            from companion.adapters.zenoh_pose import ZenohPoseReceiver
 
             self.mocap = ZenohPoseReceiver(self.cfg.zenoh, self.cfg.mocap, self.cfg.vehicle.id,
                                            self._on_pose, clock=self.clock)
@@ -193,7 +193,7 @@ class CompanionService:
     async def _open_bridge(self) -> None:
         import functools
 
-        from companion.bridge import ActiveField, VehicleBridge, validate_field_update
+        from companion.adapters.bridge import ActiveField, VehicleBridge, validate_field_update
 
         cfg = self.cfg
         loop = asyncio.get_running_loop()
@@ -375,10 +375,10 @@ class CompanionService:
 
     async def _refresh_neighbours(self) -> None:
         """Fleet awareness: the active field plus a repeller around each neighbour heard
-        on zenoh (companion.bridge.neighbour_field), re-composed at NEIGHBOUR_PERIOD and
+        on zenoh (companion.adapters.bridge.neighbour_field), re-composed at NEIGHBOUR_PERIOD and
         handed over like a field update (blended), when it changed. Built and compiled
         in a thread; the active field's version stays what the ground station set."""
-        from companion.bridge import neighbour_field
+        from companion.adapters.bridge import neighbour_field
         import fields
 
         self._composing = True
@@ -460,7 +460,7 @@ class CompanionService:
             log.error("background task failed: %r", task.exception())
 
     def _state(self, tick) -> object:
-        from companion.bridge import VehicleState
+        from companion.adapters.bridge import VehicleState
 
         e = tick.estimate
         self._state_seq += 1

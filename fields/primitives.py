@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from fields.graph import Expr, Graph
 from fields.parse import ExpressionError, parse_expression
-from fields.spec import SpecNode, node_type, param
+from fields.schema import SpecNode, node_type, param
 
 __all__ = ["KeepOut", "Vec"]
 

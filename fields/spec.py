@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any
+
+import fields.primitives  # noqa: F401  (registers the node types)
+from fields.schema import REGISTRY, SpecError, SpecNode, node_type, param
 
 __all__ = ["SpecError", "SpecNode", "param", "node_type", "parse_spec", "REGISTRY",
            "MAX_DEPTH", "MAX_NODES", "MAX_TERMS"]
@@ -20,67 +22,6 @@ __all__ = ["SpecError", "SpecNode", "param", "node_type", "parse_spec", "REGISTR
 MAX_DEPTH = 16  # nesting of combinators
 MAX_NODES = 256  # nodes in one spec
 MAX_TERMS = 64  # terms of one sum
-
-
-class SpecError(ValueError):
-    """A spec that is not a valid field; ``path`` locates the bad part."""
-
-    def __init__(self, path: str, problem: str) -> None:
-        super().__init__(f"{path}: {problem}" if path else problem)
-        self.path = path
-        self.problem = problem
-
-
-REGISTRY: dict[str, type[SpecNode]] = {}
-
-
-def node_type(name: str):
-    """Class decorator registering a spec node type under ``name``."""
-    def register(cls):
-        cls.TYPE = name
-        REGISTRY[name] = cls
-        return cls
-    return register
-
-
-def param(kind: str, default: Any = dataclasses.MISSING, *, gt: float | None = None,
-          ge: float | None = None, le: float | None = None, doc: str = "") -> Any:
-    """A spec parameter. Kinds: ``number``, ``sign`` (+1/-1), ``bool``, ``vec3``,
-    ``point`` (x, y[, z]: z defaults to 0), ``expr`` (expression string), ``field``,
-    ``fields`` (non-empty list of fields)."""
-    meta = {"kind": kind, "gt": gt, "ge": ge, "le": le, "doc": doc}
-    return field(default=default, metadata=meta)
-
-
-@dataclass(frozen=True)
-class SpecNode:
-    """Base of all node types (see :mod:`fields.primitives`)."""
-
-    TYPE: ClassVar[str] = ""
-
-    def to_spec(self) -> dict:
-        out: dict[str, Any] = {"type": self.TYPE}
-        for f in dataclasses.fields(self):
-            v = getattr(self, f.name)
-            kind = f.metadata["kind"]
-            if kind == "field":
-                v = v.to_spec()
-            elif kind == "fields":
-                v = [t.to_spec() for t in v]
-            elif kind in ("vec3", "point"):
-                v = list(v)
-            out[f.name] = v
-        return out
-
-    def children(self) -> list[SpecNode]:
-        kids: list[SpecNode] = []
-        for f in dataclasses.fields(self):
-            kind = f.metadata["kind"]
-            if kind == "field":
-                kids.append(getattr(self, f.name))
-            elif kind == "fields":
-                kids.extend(getattr(self, f.name))
-        return kids
 
 
 def _number(v: Any, path: str) -> float:
@@ -192,8 +133,6 @@ def _value(v: Any, meta: dict, path: str, depth: int, budget: _Budget) -> Any:
 
 def parse_spec(spec: Any) -> SpecNode:
     """Validate a JSON-ready spec and return its typed tree (raises :class:`SpecError`)."""
-    import fields.primitives  # noqa: F401  (registers the node types)
-
     try:
         return _parse(spec, "", 0, _Budget())
     except RecursionError:

@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from companion.bridge import (ActiveField, FieldDecision, Neighbour, VehicleBridge,
+from companion.adapters.bridge import (ActiveField, FieldDecision, Neighbour, VehicleBridge,
                               VehicleState, neighbour_field, validate_field_update)
 from companion.config import ZenohConfig
-from companion.ground import GroundStation, Unreachable
-from companion.zenoh_session import (ZenohSetupError, open_session, router_config,
+from companion.ground.station import GroundStation, Unreachable
+from companion.adapters.zenoh_session import (ZenohSetupError, open_session, router_config,
                                      session_config)
 from fields import Box, Limits, certify, from_spec
 from fields.paper import EXAMPLES

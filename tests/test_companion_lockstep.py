@@ -10,8 +10,8 @@ import pytest
 
 import fields
 from companion.config import Config, config_from_dict
-from companion.sim import LockstepSim, MocapModel
-from companion.values import FlightMode
+from companion.lab.lockstep import LockstepSim, MocapModel
+from companion.flight.values import FlightMode
 from fields.paper import CENTRE, limit_cycle
 from sitl_plant.airframe import AirframeConfig
 from sitl_plant.vehicle import Vehicle

@@ -13,8 +13,8 @@ import json
 import numpy as np
 import pytest
 
-from companion.demo import DemoOptions, read_truth, run_demo
-from companion.flightlog import read_flight
+from companion.lab.demo import DemoOptions, read_truth, run_demo
+from companion.adapters.flightlog import read_flight
 from fields.paper import CENTRE
 
 pytestmark = pytest.mark.timeout(240)

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from companion.estimator import Estimator, EstimatorParams, PoseVerdict
-from companion.values import Health, MocapPose
+from companion.flight.estimator import Estimator, EstimatorParams, PoseVerdict
+from companion.flight.values import Health, MocapPose
 
 G = 9.80665
 LEVEL = (1.0, 0.0, 0.0, 0.0)

@@ -15,9 +15,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from companion.config import Config, ConfigError, config_from_dict
-from companion.demo import _spawn, _stop, free_port, read_truth
-from companion.flightlog import read_flight
-from companion.loopback import solo
+from companion.lab.demo import _spawn, _stop, free_port, read_truth
+from companion.adapters.flightlog import read_flight
+from companion.lab.loopback import solo
 
 # The service follows the field about 9 s after its process starts (imports, connect,
 # take-off, entry) and is on the cycle 2 s later: faults start after that.
@@ -203,7 +203,7 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_
     # The forwarded vision rides the same link: in the long cut PX4 loses its position
     # too and its failsafe lands the vehicle without one (level, descending, drifting
     # with the speed it had). Whatever the autopilot chose, it came down gently.
-    from companion.demo import _clock_offset
+    from companion.lab.demo import _clock_offset
 
     truth = read_truth(tmp_path / "truth.csv")
     vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
@@ -222,7 +222,7 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
     multicast group at 5x the frame rate with NaN and denormalised quaternions, a wrong
     rigid-body id, single 1 m jumps, a frozen (repeated) frame and absurd timestamps.
     The flight goes on in the field, no failsafe, each kind counted."""
-    from companion.demo import _clock_offset
+    from companion.lab.demo import _clock_offset
     from fields.paper import CENTRE, RADIUS, radial_error
     from sitl_plant.natnet import MocapFrame, RigidBodySample, encode_frame, ned_to_motive
 
@@ -289,7 +289,7 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
 def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path):
     """20 % of MAVLink datagrams lost each way, 10 % duplicated, 10 % reordered, for 8 s
     while following: no failsafe, still following, tracking held (truth)."""
-    from companion.demo import _clock_offset
+    from companion.lab.demo import _clock_offset
     from fields.paper import radial_error
 
     with _relayed(tmp_path) as (_, relay):
@@ -384,7 +384,7 @@ def test_one_second_mocap_outage_holds_lands_and_the_estimate_recovers(tmp_path)
     """No mocap frame for 1 s while following: coasting (0.15 s) -> hold on the estimate,
     lost (0.5 s) -> the autopilot lands; once frames are back the estimate is fresh
     again within a frame or two, and the landing finishes under control."""
-    from companion.demo import _clock_offset
+    from companion.lab.demo import _clock_offset
 
     rec, truth = _fly(tmp_path, ("--mocap-outage", str(T_FAULT), "1"), seconds=T_FAULT + 8.0)
     t0 = _clock_offset(truth, rec, 0.0)  # companion time of plant t = 0
@@ -409,7 +409,7 @@ def test_one_second_mocap_outage_holds_lands_and_the_estimate_recovers(tmp_path)
 def test_permanent_mocap_loss_lands_blind_and_disarms(tmp_path):
     """The mocap goes away for good while following: hold, then the autopilot's land;
     PX4 descends without a position; touch-down, disarm, and the service stays up."""
-    from companion.demo import _clock_offset
+    from companion.lab.demo import _clock_offset
 
     rec, truth = _fly(tmp_path, ("--mocap-outage", str(T_FAULT), "inf"),
                       seconds=T_FAULT + 8.0)
@@ -431,7 +431,7 @@ def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(tmp_path)
     """Motive restarted (timestamps back to 0, frame numbers from 1) and later its host's
     clock stepped a day forward, while following: poses are timed by arrival, so the
     flight goes on, no failsafe, no pose lost to either."""
-    from companion.demo import _clock_offset
+    from companion.lab.demo import _clock_offset
     from fields.paper import radial_error
 
     rec, truth = _fly(tmp_path, ("--mocap-clock-jump", str(T_FAULT), str(-T_FAULT),
@@ -459,7 +459,7 @@ def test_pilot_mode_switch_from_a_ground_station_is_not_fought(tmp_path):
     offboard again; the autopilot holds the vehicle where it took over."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    from companion.demo import _clock_offset
+    from companion.lab.demo import _clock_offset
 
     gcs = mavlink.MAVLink(None, 255, 190)
     loiter = gcs.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,

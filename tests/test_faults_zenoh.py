@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from companion.config import ZenohConfig
-from companion.demo import _clock_offset, _spawn, read_truth
-from companion.flightlog import read_flight
-from companion.ground import GroundStation
-from companion.loopback import fleet
+from companion.lab.demo import _clock_offset, _spawn, read_truth
+from companion.adapters.flightlog import read_flight
+from companion.ground.station import GroundStation
+from companion.lab.loopback import fleet
 from fields.paper import limit_cycle, radial_error
 
 ARENA = ((-0.2, 0.4, -1.0), (2.0, 2.6, -0.2))  # field.region (the paper's arena)
@@ -102,7 +102,7 @@ def test_autopilot_restarted_mid_flight_is_not_flown_until_commanded(tmp_path):
 SLOW_GROUND_STATION = """
 import os, sys, time
 from companion.config import ZenohConfig
-from companion.zenoh_session import open_session, session_config
+from companion.adapters.zenoh_session import open_session, session_config
 s = open_session(session_config(ZenohConfig(mode="client", connect=sys.argv[1])))
 n = 0
 def slow(sample):  # a ground station that takes half a second per sample
@@ -121,7 +121,7 @@ def _flood(gs: GroundStation, seconds: float, every: float) -> list[tuple[str, o
     """Field updates fired every `every` s for `seconds`, none waited for: a third valid
     (the limit cycle, radius within 5 cm of 1 m), a third infeasible (9 m/s), a third
     junk. Returns (kind, zenoh reply handler) per request."""
-    from companion.bridge import FieldRequest
+    from companion.adapters.bridge import FieldRequest
 
     sent, k = [], 0
     t_end = time.monotonic() + seconds
@@ -148,7 +148,7 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
     and junk). Every request gets exactly one answer (accepted, refused with a reason,
     or busy), the versions count the acceptances, the control loop keeps its rate, no
     failsafe, and the state stream to the healthy ground station has no gap."""
-    from companion.bridge import FieldDecision
+    from companion.adapters.bridge import FieldDecision
 
     with fleet(tmp_path, [limit_cycle()], region=ARENA) as f:
         gs = GroundStation(ZenohConfig(mode="client", connect=f.router))

@@ -1,7 +1,7 @@
 """Fleet awareness: vehicles repel (and swirl around) the neighbours they hear on zenoh.
 
 * lockstep: two vehicles whose fields cross through one point, with and without the
-  neighbour terms (companion.bridge.neighbour_field, re-composed every 0.5 s as the
+  neighbour terms (companion.adapters.bridge.neighbour_field, re-composed every 0.5 s as the
   service does);
 * real time: one plant process with 3 vehicles, 3 companion processes, a zenoh router
   process and a ground station on 127.0.0.1; uav1 and uav2 cross, uav3 flies its own
@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 
 import fields
-from companion.bridge import Neighbour, neighbour_field
+from companion.adapters.bridge import Neighbour, neighbour_field
 from companion.config import config_from_dict
-from companion.loopback import fleet
-from companion.sim import LockstepSim
-from companion.values import FlightMode
+from companion.lab.loopback import fleet
+from companion.lab.lockstep import LockstepSim
+from companion.flight.values import FlightMode
 
 RADIUS = 0.6  # m, zenoh.neighbour_radius
 AMPLITUDE = 2.0  # m/s, zenoh.neighbour_amplitude
@@ -81,9 +81,9 @@ def _hostile_and_valid_pushes_to_uav3(router_ep: str) -> None:
     """While the fleet flies: every hostile update is refused with its reason and the
     active version stays; then valid updates, timed (round trip, and acceptance to the
     vehicle's state reporting the new version)."""
-    from companion.bridge import FieldDecision
+    from companion.adapters.bridge import FieldDecision
     from companion.config import ZenohConfig
-    from companion.ground import GroundStation
+    from companion.ground.station import GroundStation
 
     gs = GroundStation(ZenohConfig(mode="client", connect=router_ep))
     try:
@@ -132,7 +132,7 @@ def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
         for i in (1, 2, 3):
             assert f"uav{i}" in watch.stdout
         assert watch.stdout.count("follow") >= 3
-    from companion.demo import read_truth
+    from companion.lab.demo import read_truth
 
     tr = [read_truth(f.truth, sysid) for sysid in (1, 2, 3)]
     n = min(len(t.t) for t in tr)
@@ -153,7 +153,7 @@ def test_router_down_and_back_the_fleet_flies_on_and_reconnects(tmp_path):
     """zenoh is not in the control path: with the router killed the vehicles keep
     following; once it is back, ground stations see them and reach them again."""
     from companion.config import ZenohConfig
-    from companion.ground import GroundStation
+    from companion.ground.station import GroundStation
 
     specs = [destination((0.6, 0.0, -0.5)), destination((0.6, 1.4, -0.5))]
     with fleet(tmp_path, specs) as f:
@@ -177,7 +177,7 @@ def test_router_down_and_back_the_fleet_flies_on_and_reconnects(tmp_path):
             assert d.accepted and d.version == 2, d.reason
         finally:
             gs.close()
-    from companion.flightlog import read_flight
+    from companion.adapters.flightlog import read_flight
 
     for run in sorted((tmp_path / "flights").glob("uav*")):
         rec = read_flight(run)

@@ -18,8 +18,8 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common
 
 from companion.cli import main
-from companion.flightlog import FlightLog, list_flights, read_flight
-from companion.values import (Estimate, FlightMode, Health, Reference, Setpoint, SetpointForm,
+from companion.adapters.flightlog import FlightLog, list_flights, read_flight
+from companion.flight.values import (Estimate, FlightMode, Health, Reference, Setpoint, SetpointForm,
                               TickLog, Transition)
 from fields.rotation import euler_to_quat
 
@@ -126,8 +126,8 @@ def test_folder_name_and_retention(tmp_path):
 WRITER = textwrap.dedent("""
     import sys, time
     from pymavlink.dialects.v20 import common
-    from companion.flightlog import FlightLog
-    from companion.values import Estimate, FlightMode, Health, Setpoint, TickLog
+    from companion.adapters.flightlog import FlightLog
+    from companion.flight.values import Estimate, FlightMode, Health, Setpoint, TickLog
     mav = common.MAVLink(None, srcSystem=1, srcComponent=191)
     flog = FlightLog(sys.argv[1], "uav1", keep=3)
     print(flog.path, flush=True)

@@ -1,6 +1,6 @@
 """Fuzzing, the short version: every input surface for a bounded run, the expression
 safety cases, the runner's own bookkeeping, and the seeds and inputs that found defects
-(companion.fuzz; the 100,000-input campaigns are ``flatfield fuzz --count 100000``)."""
+(companion.lab.fuzz; the 100,000-input campaigns are ``flatfield fuzz --count 100000``)."""
 from __future__ import annotations
 
 import builtins
@@ -11,8 +11,8 @@ import time
 
 import pytest
 
-from companion import fuzz
-from companion.bridge import (FieldRequest, MessageError, PoseMessage, VehicleState,
+from companion.lab import fuzz
+from companion.adapters.bridge import (FieldRequest, MessageError, PoseMessage, VehicleState,
                               validate_field_update)
 from companion.cli.fuzz import format_report
 from companion.config import ConfigError, load_config

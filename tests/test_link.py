@@ -1,4 +1,4 @@
-"""companion.link and companion.preflight against the real plant over loopback UDP, and
+"""companion.adapters.link and companion.adapters.preflight against the real plant over loopback UDP, and
 against a pymavlink peer over a pty pair (serial) and TCP."""
 from __future__ import annotations
 
@@ -14,11 +14,11 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.autopilot import ARDUPILOT, PX4
+from companion.flight.autopilot import ARDUPILOT, PX4
 from companion.config import LinkConfig
-from companion.link import HeartbeatTimeout, LinkError, LinkUrl, MavlinkLink, load_signing_key, parse_url
-from companion.preflight import preflight
-from companion.values import MocapPose
+from companion.adapters.link import HeartbeatTimeout, LinkError, LinkUrl, MavlinkLink, load_signing_key, parse_url
+from companion.adapters.preflight import preflight
+from companion.flight.values import MocapPose
 from conftest import free_udp_port, plant_in_thread
 from sitl_plant.runner import PlantConfig
 

@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.config import MocapConfig
-from companion.mocap import (NAT_FRAMEOFDATA, NAT_SERVERINFO, MocapFrame, NatNetError,
+from companion.adapters.natnet import (NAT_FRAMEOFDATA, NAT_SERVERINFO, MocapFrame, NatNetError,
                              NatNetReceiver, axes_matrix, connect_packet, parse_frame,
                              parse_modeldef, parse_server_info, to_ned)
 from conftest import free_udp_port, plant_in_thread

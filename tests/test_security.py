@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.demo import _clock_offset, free_port, read_truth
-from companion.flightlog import read_flight
-from companion.loopback import solo
+from companion.lab.demo import _clock_offset, free_port, read_truth
+from companion.adapters.flightlog import read_flight
+from companion.lab.loopback import solo
 
 _TCP_LISTEN = "0A"
 

@@ -15,8 +15,8 @@ import time
 import pytest
 
 from companion.config import config_from_dict, describe
-from companion.demo import free_port
-from companion.flightlog import read_flight
+from companion.lab.demo import free_port
+from companion.adapters.flightlog import read_flight
 
 pytestmark = pytest.mark.timeout(120)
 

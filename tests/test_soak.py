@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from companion.bench import measure_soak, measure_soak_realtime
+from companion.lab.bench import measure_soak, measure_soak_realtime
 
 
 def test_lockstep_soak_short():

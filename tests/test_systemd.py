@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 
 from companion.config import Config, describe, load_config
-from companion.notify import Notifier
+from companion.adapters.notify import Notifier
 
 ROOT = Path(__file__).resolve().parent.parent
 UNITS = ROOT / "systemd"

@@ -7,10 +7,10 @@ import socket
 
 import pytest
 
-from companion.bridge import PoseMessage
+from companion.adapters.bridge import PoseMessage
 from companion.config import MocapConfig, ZenohConfig
-from companion.zenoh_pose import ZenohPoseReceiver
-from companion.zenoh_session import open_session, session_config
+from companion.adapters.zenoh_pose import ZenohPoseReceiver
+from companion.adapters.zenoh_session import open_session, session_config
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -33,8 +33,8 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from companion.config import ZenohConfig, finite_number
-from companion.values import Quat, Vec3
-from companion.zenoh_session import PREFIX, open_session, session_config
+from companion.flight.values import Quat, Vec3
+from companion.adapters.zenoh_session import PREFIX, open_session, session_config
 from fields import Box, Certificate, Field, Limits, SpecError, certify, from_spec
 from fields.flatness import YawMode
 from fields.spec import MAX_TERMS

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .values import TickLog, Transition
+from companion.flight.values import TickLog, Transition
 
 __all__ = ["FlightLog", "FlightRecord", "FlightEvent", "read_flight", "list_flights",
            "TICK_COLUMNS", "FLUSH_INTERVAL"]

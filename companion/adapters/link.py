@@ -18,7 +18,7 @@ datagram sends are non-blocking, stream writes are buffered with a bounded backl
 dropped and counted rather than delivered late).
 
 Receiving: telemetry only from the autopilot component (1) of ``cfg.system_id`` is
-decoded into :class:`companion.values.VehicleTelemetry`; everything else is counted as
+decoded into :class:`companion.flight.values.VehicleTelemetry`; everything else is counted as
 foreign. Malformed bytes are counted, never fatal. With ``cfg.signing_key`` every
 message we send is signed and only correctly signed input is accepted (see
 :class:`_SignatureCheck`). TIMESYNC requests from the vehicle are answered with our
@@ -43,9 +43,9 @@ from dataclasses import dataclass
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from companion.autopilot import Flavour, flavour
+from companion.flight.autopilot import Flavour, flavour
 from companion.config import LinkConfig
-from companion.values import MocapPose, Vec3, VehicleTelemetry
+from companion.flight.values import MocapPose, Vec3, VehicleTelemetry
 from fields.rotation import quat_to_euler
 
 __all__ = ["MavlinkLink", "LinkError", "HeartbeatTimeout", "LinkUrl", "LinkStats", "CommandResult", "parse_url",

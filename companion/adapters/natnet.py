@@ -30,8 +30,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .config import MocapConfig
-from .values import MocapPose
+from companion.config import MocapConfig
+from companion.flight.values import MocapPose
 
 __all__ = [
     "NatNetError", "RigidBody", "MocapFrame", "ServerInfo", "RigidBodyDescription",

@@ -16,7 +16,7 @@ import logging
 import math
 from dataclasses import dataclass
 
-from companion.autopilot import Flavour
+from companion.flight.autopilot import Flavour
 
 __all__ = ["preflight", "BITMASK_PARAMS", "Requirement"]
 
@@ -80,7 +80,7 @@ class Requirement:
 
 async def preflight(link, flavour: Flavour, set_params: bool) -> list[str]:
     """Check (or with set_params, set) the flavour's required parameters over link (a
-    companion.link.MavlinkLink). Returns one message per remaining problem; [] = ready."""
+    companion.adapters.link.MavlinkLink). Returns one message per remaining problem; [] = ready."""
     problems: list[str] = []
     for name, (need, why) in flavour.required_params.items():
         req = Requirement.of(name, need)

@@ -1,8 +1,8 @@
 """Mocap poses over zenoh: a subscriber on ``flatfield/<id>/pose`` (mocap.source = zenoh).
 
 For set-ups where the mocap PC cannot stream NatNet to the vehicle, a ground-side bridge
-publishes :class:`companion.bridge.PoseMessage` values. Each becomes a
-:class:`companion.values.MocapPose` stamped, like NatNet poses, with its arrival time
+publishes :class:`companion.adapters.bridge.PoseMessage` values. Each becomes a
+:class:`companion.flight.values.MocapPose` stamped, like NatNet poses, with its arrival time
 minus ``mocap.latency`` on the companion's clock. zenoh delivers on its own thread: the
 sample is decoded there and handed to the event loop; malformed samples are counted.
 """
@@ -12,10 +12,10 @@ import asyncio
 import time
 from collections.abc import Callable
 
-from companion.bridge import MessageError, PoseMessage, key
+from companion.adapters.bridge import MessageError, PoseMessage, key
 from companion.config import MocapConfig, ZenohConfig
-from companion.values import MocapPose
-from companion.zenoh_session import open_session, session_config
+from companion.flight.values import MocapPose
+from companion.adapters.zenoh_session import open_session, session_config
 
 __all__ = ["ZenohPoseReceiver"]
 

@@ -12,11 +12,11 @@ import json
 TARGETS = {  # name -> (module, options for its measure())
     "fields": ("fields.benchmark", {}),
     "plant": ("sitl_plant.bench", {}),
-    "tick": ("companion.bench", {"what": "tick"}),
-    "loop": ("companion.bench", {"what": "loop"}),
-    "fleet": ("companion.bench", {"what": "fleet"}),
-    "soak": ("companion.bench", {"what": "soak"}),
-    "soak-realtime": ("companion.bench", {"what": "soak_realtime"}),
+    "tick": ("companion.lab.bench", {"what": "tick"}),
+    "loop": ("companion.lab.bench", {"what": "loop"}),
+    "fleet": ("companion.lab.bench", {"what": "fleet"}),
+    "soak": ("companion.lab.bench", {"what": "soak"}),
+    "soak-realtime": ("companion.lab.bench", {"what": "soak_realtime"}),
 }
 
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from companion.bridge import COMMANDS
+from companion.adapters.bridge import COMMANDS
 from companion.cli.fleet import EXIT_UNREACHABLE, add_connection_arguments, open_ground
 
 EXIT_REFUSED = 3
@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.ground import Unreachable
+    from companion.ground.station import Unreachable
 
     ground, code = open_ground(args)
     if ground is None:

@@ -36,7 +36,7 @@ def run(args) -> int:
 
 
 async def _main(cfg) -> int:
-    from companion.notify import Notifier
+    from companion.adapters.notify import Notifier
     from companion.service import CompanionService
 
     stop = asyncio.Event()

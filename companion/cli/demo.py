@@ -19,7 +19,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from companion.demo import DemoOptions, run_demo
+    from companion.lab.demo import DemoOptions, run_demo
 
     if args.duration <= 0:
         print("flatfield demo: --duration must be > 0")

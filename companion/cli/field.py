@@ -85,7 +85,7 @@ def _centre(spec: dict) -> tuple[float, float, float]:
 def _remote(args: argparse.Namespace) -> int:
     """push / show: talk to the vehicle over zenoh."""
     from companion.cli.fleet import EXIT_SETUP, EXIT_UNREACHABLE, open_ground
-    from companion.ground import Unreachable
+    from companion.ground.station import Unreachable
 
     spec = None
     if args.action == "push":

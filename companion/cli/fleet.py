@@ -50,8 +50,8 @@ def zenoh_config(args: argparse.Namespace) -> ZenohConfig:
 
 def open_ground(args: argparse.Namespace):
     """A connected GroundStation, or (None, exit code) after printing why not."""
-    from companion.ground import GroundStation
-    from companion.zenoh_session import ZenohSetupError
+    from companion.ground.station import GroundStation
+    from companion.adapters.zenoh_session import ZenohSetupError
 
     try:
         cfg = zenoh_config(args)

@@ -1,6 +1,6 @@
 """`flatfield fuzz [TARGET ...] --count N --seed S`: bounded fuzzing of the input surfaces.
 
-Feeds N generated inputs to each target of :mod:`companion.fuzz` (natnet, mavlink,
+Feeds N generated inputs to each target of :mod:`companion.lab.fuzz` (natnet, mavlink,
 field, config, zenoh), prints a table per target and a summary, and exits 1 if any input
 crashed or hung; the input of each crash and hang is printed (``--json``: in full) so
 that it can be kept as a regression case. The same seed generates the same inputs.
@@ -54,7 +54,7 @@ def format_summary(reports) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion import fuzz  # pymavlink, zenoh bridge, fields: only when fuzzing
+    from companion.lab import fuzz  # pymavlink, zenoh bridge, fields: only when fuzzing
 
     names = args.targets or list(fuzz.TARGETS)
     unknown = [n for n in names if n not in fuzz.TARGETS]

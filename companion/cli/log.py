@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.flightlog import FlightRecord, read_flight
+from companion.adapters.flightlog import FlightRecord, read_flight
 from fields.rotation import quat_to_matrix
 
 

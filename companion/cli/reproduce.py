@@ -14,7 +14,7 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from companion.reproduce import run as reproduce
+    from companion.lab.reproduce import run as reproduce
 
     table = reproduce(Path(args.out), seed=args.seed, jobs=args.jobs)
     return 0 if all(r.passed for r in table) else 1

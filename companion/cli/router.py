@@ -2,7 +2,7 @@
 
 Endpoints come from ``--listen``/``--connect`` or a zenoh JSON5 ``--config`` file. With
 ``--users FILE`` (lines of ``user:password``) every session must authenticate, and the
-access control of :func:`companion.zenoh_session.router_acl` applies: ``--ground USER``
+access control of :func:`companion.adapters.zenoh_session.router_acl` applies: ``--ground USER``
 may push fields and commands, ``--vehicle ID[=USER]`` may publish only its own state.
 Runs until SIGINT or SIGTERM, then closes the session and exits 0.
 """
@@ -39,7 +39,7 @@ def _split(values) -> list[str]:
 
 
 def build(args: argparse.Namespace) -> dict:
-    from companion.zenoh_session import router_config
+    from companion.adapters.zenoh_session import router_config
 
     vehicles = dict(v.split("=", 1) if "=" in v else (v, v) for v in args.vehicle)
     return router_config(_split(args.listen) or ["tcp/0.0.0.0:7447"], connect=_split(args.connect),
@@ -52,7 +52,7 @@ def build(args: argparse.Namespace) -> dict:
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
-    from companion.zenoh_session import ZenohSetupError, to_zenoh
+    from companion.adapters.zenoh_session import ZenohSetupError, to_zenoh
 
     try:
         generated = build(args)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from companion.values import Setpoint, SetpointForm
+from companion.flight.values import Setpoint, SetpointForm
 
 __all__ = ["Flavour", "PX4", "ARDUPILOT", "flavour", "MAV_CMD_DO_SET_MODE",
            "MAV_CMD_COMPONENT_ARM_DISARM", "MAV_CMD_NAV_LAND"]

@@ -4,7 +4,7 @@ in NED, with the flatness feed-forward, producing SET_ATTITUDE_TARGET setpoints.
 Per tick, from the estimate and the reference (fields.flatness):
 
 1. commanded acceleration ``a_c = a_ref - kx e_x - kv e_v - ki int(e_x) + c v_ref,xy``
-   (a_ref only with feed-forward; the last term compensates rotor drag, companion.drag);
+   (a_ref only with feed-forward; the last term compensates rotor drag, companion.flight.drag);
 2. thrust vector ``F = m (g e3 - a_c)`` (the force the rotors must give along -b3, since
    ``m a = m g e3 - f R e3``), saturated with the vertical axis first: F_z is clamped to
    the thrust range, then the horizontal part shrinks to respect the tilt limit and the
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.values import Estimate, Reference, Setpoint, SetpointForm
+from companion.flight.values import Estimate, Reference, Setpoint, SetpointForm
 from fields.flatness import G0
 from fields.rotation import euler_to_quat_parts
 
@@ -148,7 +148,7 @@ class SE3Controller:
 
     def update(self, est: Estimate, ref: Reference, hover: float, dt: float,
                drag: float = 0.0) -> ControlOutput:
-        """drag: rotor-drag coefficient (1/s, body x-y; companion.drag), compensated at
+        """drag: rotor-drag coefficient (1/s, body x-y; companion.flight.drag), compensated at
         the reference velocity.
 
         Written on plain floats: this runs every tick, and numpy's per-call overhead on

@@ -14,15 +14,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.config import Config
-from companion.control import Gains, SE3Controller, ThrustModel, VehicleModel
-from companion.estimator import Estimator, EstimatorParams
-from companion.guidance import (FieldGuidance, blend_references, hold_reference,
+from companion.flight.control import Gains, SE3Controller, ThrustModel, VehicleModel
+from companion.flight.estimator import Estimator, EstimatorParams
+from companion.flight.guidance import (FieldGuidance, blend_references, hold_reference,
                                 trajectory_reference)
-from companion.drag import DragEstimator
-from companion.hover import HoverThrustEstimator
-from companion.supervisor import FLYING, Action, Supervisor
-from companion.trajectory import Polynomial, entry, rest_to_rest
-from companion.values import (Estimate, FlightMode, Health, MocapPose, Reference, Setpoint,
+from companion.flight.drag import DragEstimator
+from companion.flight.hover import HoverThrustEstimator
+from companion.flight.supervisor import FLYING, Action, Supervisor
+from companion.flight.trajectory import Polynomial, entry, rest_to_rest
+from companion.flight.values import (Estimate, FlightMode, Health, MocapPose, Reference, Setpoint,
                               SetpointForm, TickLog, VehicleTelemetry)
 from fields.certification import Limits
 from fields.field import Field

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 
-from companion.values import Estimate, Health, MocapPose
+from companion.flight.values import Estimate, Health, MocapPose
 from fields.flatness import G0
 from fields.rotation import axis_angle_to_quat, hat, quat_multiply, quat_to_matrix, quat_to_rotvec
 

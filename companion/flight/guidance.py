@@ -18,8 +18,8 @@ import math
 
 import numpy as np
 
-from companion.trajectory import Polynomial
-from companion.values import Estimate, Reference
+from companion.flight.trajectory import Polynomial
+from companion.flight.values import Estimate, Reference
 from fields.field import Field
 from fields.flatness import YawMode, endogenous_point, velocity_yaw
 

@@ -1,6 +1,6 @@
 """The flight-mode state machine, with failsafes. Pure: driven by values and times.
 
-Modes (companion.values.FlightMode)::
+Modes (companion.flight.values.FlightMode)::
 
     CONNECTING -> PREFLIGHT -> ARMING -> TAKEOFF -> HOVER -> ENTRY -> FOLLOW
                                                         HOLD <-> (any flying mode)
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from companion.values import Estimate, FlightMode, Health, Transition, VehicleTelemetry
+from companion.flight.values import Estimate, FlightMode, Health, Transition, VehicleTelemetry
 
 __all__ = ["Supervisor", "Action", "FLYING"]
 

@@ -11,10 +11,10 @@ from __future__ import annotations
 import asyncio
 from collections.abc import AsyncIterator
 
-from companion.bridge import (COMMANDS, ActiveField, CommandReply, FieldDecision,
+from companion.adapters.bridge import (COMMANDS, ActiveField, CommandReply, FieldDecision,
                               FieldRequest, MessageError, VehicleState, key)
 from companion.config import ZenohConfig
-from companion.zenoh_session import PREFIX, open_session, session_config
+from companion.adapters.zenoh_session import PREFIX, open_session, session_config
 
 __all__ = ["GroundStation", "Unreachable"]
 

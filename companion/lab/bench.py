@@ -14,7 +14,7 @@
 * soak-realtime: a 10-minute flight of the service process on the plant process over
   UDP: the service's memory, its control rate and its logs' growth per 30 s (trends).
 * fleet: N vehicles as real processes on loopback with a zenoh router
-  (companion.loopback): missed control ticks and zenoh state samples lost.
+  (companion.lab.loopback): missed control ticks and zenoh state samples lost.
 """
 from __future__ import annotations
 
@@ -39,8 +39,8 @@ def measure_tick(seconds: float) -> dict:
     while the lockstep plant flies the limit cycle: real poses, real states."""
     import fields
     from companion.config import Config
-    from companion.sim import LockstepSim
-    from companion.values import FlightMode
+    from companion.lab.lockstep import LockstepSim
+    from companion.flight.values import FlightMode
     from fields.paper import limit_cycle
     from pymavlink.dialects.v20 import common as mavlink
 
@@ -81,9 +81,9 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
     from pathlib import Path
 
     from companion.config import config_from_dict
-    from companion.demo import _spawn, _stop, free_port
+    from companion.lab.demo import _spawn, _stop, free_port
     from companion.service import CompanionService
-    from companion.values import FlightMode
+    from companion.flight.values import FlightMode
 
     with tempfile.TemporaryDirectory() as tmp:
         p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
@@ -209,18 +209,18 @@ def format_table(f: dict) -> str:
 
 
 def measure_fleet(n: int, seconds: float, rate_hz: float = 100.0) -> dict:
-    """N vehicles on loopback (companion.loopback), each holding its own point in the
+    """N vehicles on loopback (companion.lab.loopback), each holding its own point in the
     field (an attractor at its start, in FOLLOW): per companion the control ticks missed
     against rate_hz (from its flight log), and the zenoh state samples lost on the way to
     a ground station (gaps in each vehicle's state sequence numbers)."""
     import tempfile
     from pathlib import Path
 
-    from companion.bridge import VehicleState
+    from companion.adapters.bridge import VehicleState
     from companion.config import ZenohConfig
-    from companion.flightlog import read_flight
-    from companion.loopback import fleet
-    from companion.zenoh_session import open_session, session_config
+    from companion.adapters.flightlog import read_flight
+    from companion.lab.loopback import fleet
+    from companion.adapters.zenoh_session import open_session, session_config
 
     def hold(i):
         return {"type": "sum", "terms": [
@@ -287,7 +287,7 @@ def measure_soak(minutes: float) -> dict:
     tracking error per chunk (from the plant's truth)."""
     import fields
     from companion.config import Config
-    from companion.sim import LockstepSim
+    from companion.lab.lockstep import LockstepSim
     from fields.paper import limit_cycle, radial_error
 
     sim = LockstepSim(Config(), fields.from_spec(limit_cycle(1.4)), start=(0.5, 0.0, 0.0))
@@ -313,7 +313,7 @@ def measure_soak(minutes: float) -> dict:
 
 def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float = 200.0,
                           settle: float = 15.0) -> dict:
-    """The service as a real process flying the plant process (companion.loopback.solo)
+    """The service as a real process flying the plant process (companion.lab.loopback.solo)
     for ``minutes`` of the limit cycle after take-off and entry (``settle`` s after the
     processes start), in chunks of chunk_s: the
     service's resident memory and its logs' size at each chunk's end, then from the
@@ -323,9 +323,9 @@ def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float 
     import tempfile
     from pathlib import Path
 
-    from companion.demo import _clock_offset, read_truth
-    from companion.flightlog import read_flight
-    from companion.loopback import solo
+    from companion.lab.demo import _clock_offset, read_truth
+    from companion.adapters.flightlog import read_flight
+    from companion.lab.loopback import solo
     from fields.paper import radial_error
 
     chunks = max(2, int(round(minutes * 60.0 / chunk_s)))

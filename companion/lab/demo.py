@@ -127,7 +127,7 @@ def _stop(p: subprocess.Popen, timeout: float = 20.0) -> int | None:
 
 async def _fly(opts: DemoOptions, ports: dict, procs: dict, tl: Timeline, log) -> str | None:
     """The ground-station side of the flight. Returns an error text, or None."""
-    from companion.ground import GroundStation, Unreachable
+    from companion.ground.station import GroundStation, Unreachable
 
     zc = ZenohConfig(mode="peer", connect=f"tcp/127.0.0.1:{ports['zenoh']}")
     gs = await asyncio.to_thread(GroundStation, zc)
@@ -275,7 +275,7 @@ def _flight_dir(out: Path) -> Path | None:
 
 def summarise(opts: DemoOptions, out: Path, truth_path: Path, tl: Timeline, plant_t0: float,
               wall: float, error: str | None, exit_codes: dict) -> dict:
-    from companion.flightlog import read_flight
+    from companion.adapters.flightlog import read_flight
 
     s: dict = {"autopilot": opts.autopilot, "duration_s": round(wall, 2), "error": error,
                "exit_codes": exit_codes, "field_updates": tl.updates}
@@ -320,7 +320,7 @@ def summarise(opts: DemoOptions, out: Path, truth_path: Path, tl: Timeline, plan
 
 
 def figures(opts: DemoOptions, out: Path, truth_path: Path, tl: Timeline, plant_t0: float) -> None:
-    from companion.plots import error_figure, pyplot, trajectory_3d
+    from companion.lab.plots import error_figure, pyplot, trajectory_3d
 
     if not truth_path.exists():
         return
@@ -348,7 +348,7 @@ def figures(opts: DemoOptions, out: Path, truth_path: Path, tl: Timeline, plant_
               "tilt, deg": {"truth": np.degrees(np.arccos(np.clip(b3z, -1, 1)))}}
     flight = _flight_dir(out)
     if flight is not None:
-        from companion.flightlog import read_flight
+        from companion.adapters.flightlog import read_flight
 
         rec = read_flight(flight)
         # The flight log runs on the monotonic clock; truth on plant time from its start.

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.autopilot import flavour
+from companion.flight.autopilot import flavour
 from companion.config import Config
-from companion.core import FlightCore
-from companion.values import MocapPose, VehicleTelemetry
+from companion.flight.core import FlightCore
+from companion.flight.values import MocapPose, VehicleTelemetry
 from fields.field import Field
 from fields.rotation import axis_angle_to_quat, quat_multiply
 from sitl_plant.values import AttitudeTarget, Command, ExternalPose, LandedState, PoseSource

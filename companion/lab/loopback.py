@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.config import config_from_dict, describe
-from companion.demo import _spawn, _stop, free_port
+from companion.lab.demo import _spawn, _stop, free_port
 
 __all__ = ["Fleet", "fleet", "consecutive_ports", "Solo", "solo"]
 

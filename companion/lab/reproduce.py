@@ -29,8 +29,8 @@ import numpy as np
 
 import fields
 from companion.config import config_from_dict
-from companion.core import limits_of
-from companion.values import FlightMode
+from companion.flight.core import limits_of
+from companion.flight.values import FlightMode
 from fields import paper
 
 __all__ = ["Flight", "Row", "fly", "run", "integral_curve"]
@@ -80,7 +80,7 @@ class Row:
 
 
 def fly(f: Flight) -> Flown:
-    from companion.sim import LockstepSim
+    from companion.lab.lockstep import LockstepSim
 
     t0 = time.perf_counter()
     cfg = config_from_dict({"control": {"feedforward": f.feedforward}})
@@ -280,7 +280,7 @@ def markdown(table: list[Row]) -> str:
 
 # -- figures ----------------------------------------------------------------------------
 def figures(out: Path, flown: dict[str, Flown], s_max: float, speeds) -> list[Path]:
-    from companion.plots import pyplot, top_view, trajectory_3d
+    from companion.lab.plots import pyplot, top_view, trajectory_3d
     from fields.plot import flow_figure
 
     plt = pyplot()
