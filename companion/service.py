@@ -498,5 +498,5 @@ class CompanionService:
                                      link=dataclasses.asdict(self.link.stats) if self.link else None,
                                      mocap=(dataclasses.asdict(self.mocap.counters)
                                             if hasattr(self.mocap, "counters") else None),
-                                     overruns=self.stats.overruns)
+                                     ticks=self.stats.ticks, overruns=self.stats.overruns)
             self.flightlog.close()

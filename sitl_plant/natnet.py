@@ -29,6 +29,7 @@ import math
 import random
 import socket
 import struct
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -302,6 +303,7 @@ class NatNetServer:
         self.malformed = 0
         self.frames_sent = 0
         self._queue: list[MocapFrame] = []
+        self._scheduled: deque[bytes] = deque()  # packets handed to call_later, in order
         self._latest: bytes | None = None
         self._cmd: asyncio.DatagramTransport | None = None
         self._mcast: socket.socket | None = None
@@ -404,10 +406,13 @@ class NatNetServer:
         while n < len(q) and q[n].t_transmit <= now + horizon:
             frame = q[n]
             packet = encode_frame(frame, self.version)
-            if frame.t_transmit <= now or call_later is None:
+            if call_later is None or (frame.t_transmit <= now and not self._scheduled):
                 self._send(packet)
             else:
-                call_later(frame.t_transmit - now, self._send, packet)
+                # Each timer sends the oldest scheduled packet, not its own: timers due
+                # together (a late loop) may fire in any order, a stream never reorders.
+                self._scheduled.append(packet)
+                call_later(max(0.0, frame.t_transmit - now), self._send_scheduled)
             n += 1
         if n:
             del q[:n]
@@ -415,6 +420,9 @@ class NatNetServer:
         for a in stale:
             del self.clients[a]
             log.info("NatNet client %s:%d timed out", *a)
+
+    def _send_scheduled(self) -> None:
+        self._send(self._scheduled.popleft())
 
     def _send(self, packet: bytes) -> None:
         self._latest = packet

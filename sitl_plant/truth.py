@@ -8,8 +8,7 @@ armed (0/1), mode (autopilot's mode name).
 """
 from __future__ import annotations
 
-import time
-from typing import TextIO
+import threading
 
 from .vehicle import Vehicle
 
@@ -18,34 +17,54 @@ COLUMNS = ("t", "sysid", "x", "y", "z", "vx", "vy", "vz", "qw", "qx", "qy", "qz"
 
 
 class TruthRecorder:
-    """Write rows with :meth:`record`; the caller decides when (e.g. every 10 ms of plant time)."""
+    """Write rows with :meth:`record`; the caller decides when (e.g. every 10 ms of plant time).
+
+    Rows are written to the file by a thread of their own: a write may block behind the
+    disk's writeback on a busy machine, and on the plant's loop that would stall the
+    vehicle's physics and its mocap stream."""
 
     def __init__(self, path: str, flush_interval: float = 1.0) -> None:
         self.path = path
-        self._f: TextIO = open(path, "w", encoding="utf-8", newline="")
+        self._f = open(path, "w", encoding="utf-8", newline="")
         self._f.write(",".join(COLUMNS) + "\n")
         self._f.flush()
         self._flush_interval = flush_interval
-        self._last_flush = time.monotonic()
+        self._rows: list[str] = []
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
         self.rows = 0
+        self._thread = threading.Thread(target=self._writer, name="truth", daemon=True)
+        self._thread.start()
 
     def record(self, vehicles: list[Vehicle]) -> None:
-        w = self._f.write
+        out = []
         for v in vehicles:
             s = v.physics
             c = v.core
             f1, f2, f3, f4 = s.thrust
-            w(f"{s.t:.4f},{v.sysid},{s.px:.5f},{s.py:.5f},{s.pz:.5f},{s.vx:.5f},{s.vy:.5f},"
-              f"{s.vz:.5f},{s.qw:.6f},{s.qx:.6f},{s.qy:.6f},{s.qz:.6f},{s.wx:.5f},{s.wy:.5f},"
-              f"{s.wz:.5f},{f1:.4f},{f2:.4f},{f3:.4f},{f4:.4f},{int(s.landed)},"
-              f"{int(c.armed)},{c.status().mode_name}\n")
-            self.rows += 1
-        now = time.monotonic()
-        if now - self._last_flush >= self._flush_interval:
+            out.append(f"{s.t:.4f},{v.sysid},{s.px:.5f},{s.py:.5f},{s.pz:.5f},{s.vx:.5f},{s.vy:.5f},"
+                       f"{s.vz:.5f},{s.qw:.6f},{s.qx:.6f},{s.qy:.6f},{s.qz:.6f},{s.wx:.5f},{s.wy:.5f},"
+                       f"{s.wz:.5f},{f1:.4f},{f2:.4f},{f3:.4f},{f4:.4f},{int(s.landed)},"
+                       f"{int(c.armed)},{c.status().mode_name}\n")
+        with self._lock:
+            self._rows += out
+        self.rows += len(out)
+
+    def _drain(self) -> None:
+        with self._lock:
+            rows, self._rows = self._rows, []
+        if rows:
+            self._f.write("".join(rows))
             self._f.flush()
-            self._last_flush = now
+
+    def _writer(self) -> None:
+        while not self._closed.wait(self._flush_interval):
+            self._drain()
 
     def close(self) -> None:
-        if not self._f.closed:
-            self._f.flush()
-            self._f.close()
+        if self._f.closed:
+            return
+        self._closed.set()
+        self._thread.join()
+        self._drain()
+        self._f.close()

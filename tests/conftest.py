@@ -6,6 +6,28 @@ import contextlib
 import socket
 import threading
 
+import pytest
+
+# Real-time flights (a service and a plant process, about 45 % of a core together, plus
+# the test) run in two serial lanes, each lane on one xdist worker, beside the CPU-bound
+# tests on the others (pyproject: -n 3 --dist loadgroup). Three flights at once on a
+# 2-core machine starve each other (measured: a 180 ms mocap stall, a coasting
+# failsafe); two lanes fit beside a busy core. The lanes hold about equal flight time.
+FLIGHT_LANES = {
+    "test_faults.py": "flights-a", "test_plant_mavlink.py": "flights-a",
+    "test_service_notify.py": "flights-a",
+    "test_fleet.py": "flights-b", "test_e2e.py": "flights-b", "test_faults_zenoh.py": "flights-b",
+    "test_soak.py": "flights-b", "test_security.py": "flights-b",
+}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        lane = FLIGHT_LANES.get(item.path.name)
+        if lane is not None:
+            item.add_marker(pytest.mark.xdist_group(lane))
+
 
 def free_udp_port() -> int:
     """A UDP port on 127.0.0.1 that was free a moment ago (bind to 0, read, close)."""

@@ -16,6 +16,7 @@ import pytest
 from companion.lab.demo import DemoOptions, read_truth, run_demo
 from companion.adapters.flightlog import read_flight
 from fields.paper import CENTRE
+from realtime import RATE_FLOOR
 
 pytestmark = pytest.mark.timeout(240)
 
@@ -36,7 +37,9 @@ def test_demo_flight_over_loopback(tmp_path, autopilot):
     assert s["radial_rms_m"] < 0.02 and s["altitude_rms_m"] < 0.015
     assert s["converged_s"] < 8.0
     assert s["failsafes"] == []  # in particular no offboard / guided loss
-    assert 190.0 <= s["setpoint_rate_hz"] <= 210.0  # control.rate_hz = 200
+    # control.rate_hz = 200: held (RATE_FLOOR), and never above it (a late tick moves
+    # the schedule instead of bursting; 1 % for the span's end points).
+    assert RATE_FLOOR * 200.0 <= s["setpoint_rate_hz"] <= 1.01 * 200.0
     assert s["field_updates"] == {"accepted": 1, "rejected": 1}
     # The spiral was flown: by the landing command the vehicle is well inside the circle.
     truth = read_truth(tmp_path / "truth.csv")

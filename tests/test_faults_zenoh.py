@@ -20,6 +20,7 @@ from companion.adapters.flightlog import read_flight
 from companion.ground.station import GroundStation
 from companion.lab.loopback import fleet
 from fields.paper import limit_cycle, radial_error
+from realtime import RATE_FLOOR, STALL_S
 
 ARENA = ((-0.2, 0.4, -1.0), (2.0, 2.6, -0.2))  # field.region (the paper's arena)
 
@@ -191,9 +192,11 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
     assert not fs, fs
     w = (rec.t >= t0) & (rec.t <= t_answered)
     assert set(rec.mode[w]) == {"follow"}
+    # The loop at its rate (fleet(): 100 Hz) through the flood, never stalled: a
+    # certification waited for on the loop (about 20 ms, 20 a second) would cost 40 %.
     period = np.diff(rec.t[w])
-    late = float(np.mean(period > 1.5 / 100.0))  # fleet(): 100 Hz control
-    assert late < 0.01, late
+    held = len(period) / (rec.t[w][-1] - rec.t[w][0]) / 100.0
+    assert held >= RATE_FLOOR and period.max() < STALL_S, (held, period.max())
     # The healthy ground station heard every state sample through it (20 Hz, seq gaps).
     seq = np.array([s for t, s, _, _ in got if t0 <= t <= t_answered])
     gaps = int(np.sum(np.diff(seq) - 1))
@@ -206,7 +209,7 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
     slow_n = int(out.split()[-1])
     print(f"field flood: {len(answers)} requests in {t1 - t0:.1f} s -> {len(accepted)} accepted "
           f"(v2..v{final.version}), {len(busy)} busy, {len(refused)} refused; all answered "
-          f"{t_answered - t1:.1f} s after the last; control ticks late {late * 100:.2f} % "
-          f"(p99 period {np.percentile(period, 99) * 1e3:.1f} ms); state samples lost to the "
+          f"{t_answered - t1:.1f} s after the last; control rate held {held * 100:.1f} % "
+          f"(p99 period {np.percentile(period, 99) * 1e3:.1f} ms, max {period.max() * 1e3:.1f} ms); state samples lost to the "
           f"healthy ground station {gaps}; the slow one took {slow_n} in 14 s; radial error "
           f"max {np.abs(rad).max() * 1e3:.0f} mm (radius changes of up to 5 cm included)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from companion.lab.bench import measure_soak, measure_soak_realtime
+from realtime import RATE_FLOOR
 
 
 def test_lockstep_soak_short():
@@ -21,7 +22,7 @@ def test_realtime_soak_short():
     f = measure_soak_realtime(0.2, chunk_s=6.0, settle=12.0)
     print(f)
     assert not f["failsafes"], f["failsafes"]
-    assert f["tick_hz_min"] > 0.95 * f["rate_hz"]
+    assert f["tick_hz_min"] >= RATE_FLOOR * f["rate_hz"]  # in every 6 s chunk
     assert abs(f["log_bytes_per_tick_last"] / f["log_bytes_per_tick_first"] - 1.0) < 0.2
     assert f["rss_mb_last"] - f["rss_mb_first"] < 10.0
     assert f["radial_rms_mm_max"] < 20.0

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import logging.handlers
+import queue
 import signal
 import sys
 
@@ -30,9 +32,22 @@ def run(args) -> int:
     if args.check_config:
         print(f"{args.config or 'embedded defaults'}: valid")
         return 0
-    logging.basicConfig(level=cfg.log.level.upper(), stream=sys.stderr,
-                        format="%(levelname)s %(name)s: %(message)s")
-    return asyncio.run(_main(cfg))
+    # Records are queued by the caller and written to stderr (a file, or the pipe to
+    # journald) by a thread of their own: a write may block behind the disk's writeback
+    # or a full pipe, and on the control loop that is a stall (measured on a busy
+    # machine: 211 ms inside one warning, a coasting failsafe).
+    records: queue.SimpleQueue = queue.SimpleQueue()
+    out = logging.StreamHandler(sys.stderr)
+    out.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    writer = logging.handlers.QueueListener(records, out)
+    root = logging.getLogger()
+    root.setLevel(cfg.log.level.upper())
+    root.addHandler(logging.handlers.QueueHandler(records))
+    writer.start()
+    try:
+        return asyncio.run(_main(cfg))
+    finally:
+        writer.stop()  # writes what is queued
 
 
 async def _main(cfg) -> int:

@@ -1,0 +1,46 @@
+"""What the real-time tests may assert about time, derived from what the service
+promises, so that a busy machine (CI on a shared host, another build beside it) does not
+turn a scheduling delay into a red test. Tight timing figures are printed by the
+benchmarks (`flatfield bench loop`, `bench soak-realtime`), not asserted here."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+# The service promises the autopilot an unbroken setpoint stream: PX4 wants >= 2 Hz
+# (COM_OF_LOSS_T 1 s after that), ArduPilot GUID_TIMEOUT 3 s. A control loop that never
+# pauses longer than half of PX4's 0.5 s proof-of-life interval keeps that promise with
+# the other half left for the link. A busy 2-core machine was measured pausing the loop
+# 50-60 ms (a scheduling quantum or two): far inside this bound, far outside 5 ms.
+STALL_S = 0.25
+
+# Ticks per second the loop must hold over a window of seconds: it never bursts to
+# catch up (a late tick moves the schedule), so lost time is lost ticks; 10 % is what a
+# few stalls of STALL_S in 5 s cost at most, and a loop at 100 Hz in place of 200 Hz
+# (a spin or timer defect) still fails it.
+RATE_FLOOR = 0.9
+
+# The flight log's events reach the disk every FLUSH_INTERVAL (0.5 s): a test waiting
+# for one polls at a tenth of that.
+_POLL_S = 0.05
+
+
+def wait_for_mode(flights: Path, mode: str, timeout: float, *, alive=None) -> float:
+    """Wait until the flight log under `flights` (one vehicle's) records a transition to
+    `mode`; return its time (s, the service's monotonic clock). `alive()` returning False
+    (the service died) or `timeout` s passing fails the wait."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for events in sorted(flights.glob("*/events.jsonl")):
+            for line in events.read_text().splitlines():
+                try:
+                    e = json.loads(line)
+                except ValueError:  # a line being written
+                    continue
+                if e.get("kind") == "transition" and e.get("new") == mode:
+                    return float(e["t"])
+        if alive is not None and not alive():
+            raise AssertionError(f"the service stopped before {mode}")
+        time.sleep(_POLL_S)
+    raise AssertionError(f"no transition to {mode} within {timeout} s")
