@@ -115,6 +115,7 @@ class FlightConfig:
     takeoff_altitude: float = opt(0.5, "m", "hover altitude above the take-off point", gt=0)
     takeoff_speed: float = opt(0.5, "m/s", "mean climb speed", gt=0)
     land_speed: float = opt(0.3, "m/s", "mean descent speed", gt=0)
+    force_disarm_after: float = opt(5.0, "s", "after touchdown and spool-down, the autopilot still not reporting the vehicle landed: force the disarm once the mocap has shown it sitting still this long", gt=0)
     entry_point: tuple = opt((), "m", "NED field entry point ([] = ahead of the hover point along the field)")
     auto_follow: bool = opt(True, "", "take off and enter the field without a command")
     yaw: str = opt("fixed", "", "yaw along the field: fixed or velocity", choices=("fixed", "velocity"))

@@ -290,6 +290,7 @@ class CompanionService:
         next_fwd = next_tick
         last_start = None
         spin = self.cfg.control.spin_ms * 1e-3
+        served = False
         while not stop.is_set() and (until is None or not until()):
             now = self.clock()
             if now < next_tick:
@@ -298,6 +299,16 @@ class CompanionService:
                 # served) until it is due.
                 await asyncio.sleep(next_tick - now - spin if next_tick - now > spin else 0)
                 continue
+            if not served:
+                # Due: one more pass of the loop first, so the callbacks for what the last
+                # select saw (poses that arrived while the process was not scheduled) run
+                # before the tick; else a stalled loop wakes to a tick that judges the
+                # mocap by stale poses (measured: a 169 ms stall, a coasting failsafe,
+                # the poses in the socket all along).
+                served = True
+                await asyncio.sleep(0)
+                continue
+            served = False
             start = self.clock()
             if last_start is not None:
                 self.stats.periods.append(start - last_start)

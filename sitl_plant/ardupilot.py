@@ -24,6 +24,7 @@ import math
 from .autopilot import (MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                         MAV_MODE_FLAG_GUIDED_ENABLED, MAV_MODE_FLAG_STABILIZE_ENABLED,
                         AutopilotCore, CoreConfig)
+from .land_detector import ArduCopterLandDetector
 from .params import ParamStore, ardupilot_params
 from .physics import QuadrotorPhysics
 from .values import (ATTITUDE_IGNORE, THROTTLE_IGNORE, AttitudeTarget, Command, CommandAck,
@@ -61,6 +62,7 @@ class ArduPilotCore(AutopilotCore):
         self._level_yaw = 0.0
         self.rejected_targets = 0
         self._rejecting = False
+        self._lander = ArduCopterLandDetector()
         super().__init__(physics, params, config, sysid, compid)
 
     # ---- parameters ---------------------------------------------------------------------
@@ -71,6 +73,10 @@ class ArduPilotCore(AutopilotCore):
         p = self.params
         self.att_ctrl.set_gains((p["ATC_ANG_RLL_P"], p["ATC_ANG_PIT_P"], p["ATC_ANG_YAW_P"]), 1.0)
         self.mixer.thrust_curve = p["MOT_THST_EXPO"]
+
+    def _land_detector(self, t: float, dt: float) -> bool:
+        return self._lander.update(dt, self.armed, self._thrust_sp, self.phys.accel,
+                                   self._target_tilt())
 
     def _disarm_delays(self) -> tuple[float, float]:
         d = self.params["DISARM_DELAY"]

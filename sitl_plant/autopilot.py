@@ -96,6 +96,7 @@ class AutopilotCore(abc.ABC):
         self._armed_at = 0.0
         self._has_flown = False
         self._landed_since: float | None = physics.t if physics.landed else None
+        self.detected_landed = physics.landed  # the land detector's verdict, not the contact
         # Inner-loop demand, written by the profile's guidance: an attitude (with body-rate
         # feed-forward) or, when _q_sp is None, a body-rate setpoint; collective thrust.
         self._q_sp: tuple | None = (physics.qw, physics.qx, physics.qy, physics.qz)
@@ -141,6 +142,10 @@ class AutopilotCore(abc.ABC):
     @abc.abstractmethod
     def _mode_status(self) -> tuple[int, int, str]:
         """(base mode flags without ARMED, custom_mode, human-readable mode name)."""
+
+    @abc.abstractmethod
+    def _land_detector(self, t: float, dt: float) -> bool:
+        """The profile's land detector, run at the outer-loop rate: landed or not."""
 
     @abc.abstractmethod
     def _disarm_delays(self) -> tuple[float, float]:
@@ -238,7 +243,7 @@ class AutopilotCore(abc.ABC):
             return CommandAck(cmd.command, MavResult.ACCEPTED)
         if not self.armed:
             return CommandAck(cmd.command, MavResult.ACCEPTED)
-        if not self.phys.landed and not force:
+        if not self.detected_landed and not force:
             why = "Disarming denied: not landed"
             return CommandAck(cmd.command, MavResult.DENIED, why)
         self.disarm("commanded")
@@ -269,12 +274,19 @@ class AutopilotCore(abc.ABC):
             self._inner(self._ctrl_dt)
         self.next_due = min(self._next_outer, self._next_ctrl) - 1e-9
 
+    def _target_tilt(self) -> float:
+        """Tilt (rad) of the attitude target; 0 in rate mode (no attitude target)."""
+        q = self._q_sp
+        if q is None:
+            return 0.0
+        return math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))))
+
     def _landed_bookkeeping(self, t: float) -> None:
-        landed = self.phys.landed
+        if not self.phys.landed and self.armed:
+            self._has_flown = True
+        self.detected_landed = landed = self._land_detector(t, self._outer_dt)
         if not landed:
             self._landed_since = None
-            if self.armed:
-                self._has_flown = True
         elif self._landed_since is None:
             self._landed_since = t
         if self.armed and landed:
@@ -312,7 +324,7 @@ class AutopilotCore(abc.ABC):
         return out
 
     def landed_state(self) -> LandedState:
-        if self.phys.landed:
+        if self.detected_landed:
             return LandedState.ON_GROUND
         return LandedState.IN_AIR
 
@@ -395,7 +407,14 @@ class AutopilotCore(abc.ABC):
     def _land(self, dt: float, speed: float, target, yaw: float, hover: float,
               tilt_max: float):
         """Descend at speed (m/s) over target's horizontal position (or where it is), or
-        level without a position. Returns the horizontal target kept."""
+        level without a position. Returns the horizontal target kept.
+
+        On the ground the motors go to idle, as both autopilots' landing does once its
+        first detector stage has fired (PX4 maybe-landed, ArduCopter land_complete_maybe);
+        the land detector then sees the thrust at its floor and lands."""
+        if self.phys.landed:
+            self._idle_on_ground()
+            return target
         pos = self.position_estimate()
         if pos is None:
             self._level(dt, -speed, yaw, hover)

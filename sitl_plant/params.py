@@ -46,6 +46,13 @@ def px4_params(hover_thrust: float, thrust_curve: float) -> tuple[ParamSpec, ...
            "6 Terminate, 7 Disarm"),
         _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "s", "auto-disarm delay after landing (<0: off)"),
         _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "s", "auto-disarm if no take-off (<0: off)"),
+        # The land detector (src/modules/land_detector, its parameter defaults).
+        _f("MPC_THR_MIN", 0.12, 0.05, 1.0, "norm", "minimum collective thrust in auto modes"),
+        _f("MPC_MANTHR_MIN", 0.08, 0.0, 1.0, "norm", "minimum collective thrust without climb-rate control"),
+        _f("LNDMC_TRIG_TIME", 1.0, 0.1, 10.0, "s", "land detection time over its three stages"),
+        _f("LNDMC_Z_VEL_MAX", 0.25, 0.0, 10.0, "m/s", "vertical speed below which it may be landed"),
+        _f("LNDMC_XY_VEL_MAX", 1.5, 0.0, 10.0, "m/s", "horizontal speed below which it may be landed"),
+        _f("LNDMC_ROT_MAX", 20.0, 0.0, 360.0, "deg/s", "roll/pitch rate below which it may be landed"),
         # PX4's default is 0 (nothing fused); a mocap vehicle is configured for
         # horizontal + vertical position + yaw (1 + 2 + 8 = 11), as the PX4 docs instruct.
         _i("EKF2_EV_CTRL", 11, 0, 15,

@@ -23,6 +23,7 @@ import math
 from .autopilot import (MAV_CMD_NAV_LAND, MAV_CMD_NAV_TAKEOFF, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
                         MAV_MODE_FLAG_GUIDED_ENABLED, MAV_MODE_FLAG_STABILIZE_ENABLED,
                         AutopilotCore, CoreConfig)
+from .land_detector import PX4LandDetector
 from .params import ParamStore, px4_params
 from .physics import QuadrotorPhysics
 from .values import (ATTITUDE_IGNORE, BODY_PITCH_RATE_IGNORE, BODY_ROLL_RATE_IGNORE,
@@ -68,6 +69,7 @@ class Px4Core(AutopilotCore):
         self._hold_target: tuple | None = None
         self._hold_yaw = 0.0
         super().__init__(physics, params, config, sysid, compid)
+        self._lander = PX4LandDetector(self.params)
 
     # ---- parameters ---------------------------------------------------------------------
     def _thrust_curve_param(self) -> float:
@@ -85,6 +87,11 @@ class Px4Core(AutopilotCore):
 
     def _vision_delay(self) -> float:
         return self.params["EKF2_EV_DELAY"] / 1000.0
+
+    def _land_detector(self, t: float, dt: float) -> bool:
+        p = self.phys
+        return self._lander.update(t, self.armed, self._thrust_sp, (p.vx, p.vy, p.vz),
+                                   math.hypot(p.wx, p.wy))
 
     def _disarm_delays(self) -> tuple[float, float]:
         return self.params["COM_DISARM_LAND"], self.params["COM_DISARM_PRFLT"]
@@ -208,7 +215,7 @@ class Px4Core(AutopilotCore):
         return base, (main << 16) | (sub << 24), MODE_NAMES[self.mode]
 
     def landed_state(self) -> LandedState:
-        if self.phys.landed:
+        if self.detected_landed:
             return LandedState.ON_GROUND
         if self.mode == AUTO_LAND:
             return LandedState.LANDING

@@ -84,6 +84,7 @@ def _px4_in_offboard(altitude=2.0) -> Vehicle:
     assert v.command(mode_command(6)).result == MavResult.ACCEPTED
     g = v.physics.cfg
     v.physics.set_state((0.0, 0.0, -altitude), motor_thrusts=(g.mass * g.gravity / 4,) * 4)
+    fly(v, 0.02, AttitudeTarget(7, LEVEL, (0, 0, 0), hover))  # its land detector sees the flight
     return v
 
 

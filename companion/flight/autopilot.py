@@ -27,6 +27,7 @@ __all__ = ["Flavour", "PX4", "ARDUPILOT", "flavour", "MAV_CMD_DO_SET_MODE",
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_NAV_LAND = 21
+FORCE_MAGIC = 21196.0  # ARM_DISARM param2 that overrides the autopilot's checks
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_AUTOPILOT_ARDUPILOTMEGA = 3
 MAV_AUTOPILOT_PX4 = 12
@@ -78,6 +79,8 @@ class Flavour:
             return self.set_offboard()
         if action in ("arm", "disarm"):
             return MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if action == "arm" else 0.0,) + (0.0,) * 6
+        if action == "force_disarm":  # MAV_CMD_COMPONENT_ARM_DISARM param2: PX4 and ArduPilot
+            return MAV_CMD_COMPONENT_ARM_DISARM, (0.0, FORCE_MAGIC) + (0.0,) * 5
         if action == "autopilot_land":
             return MAV_CMD_NAV_LAND, (0.0,) * 7
         raise ValueError(f"unknown action {action!r}")

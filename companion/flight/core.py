@@ -21,6 +21,7 @@ from companion.flight.guidance import (FieldGuidance, blend_references, hold_ref
 from companion.flight.drag import DragEstimator
 from companion.flight.hover import HoverThrustEstimator
 from companion.flight.supervisor import FLYING, Action, Supervisor
+from companion.flight.touchdown import Touchdown
 from companion.flight.trajectory import Polynomial, entry, rest_to_rest
 from companion.flight.values import (Estimate, FlightMode, Health, MocapPose, Reference, Setpoint,
                               SetpointForm, TickLog, VehicleTelemetry)
@@ -32,6 +33,7 @@ from fields.rotation import quat_to_euler, quat_to_matrix
 __all__ = ["FlightCore", "TickOutput"]
 
 TOUCHDOWN_SPEED = 0.25  # m/s: final descent once the landing trajectory has ended
+LAST_DECIMETRE = 0.1  # m above the ground: ground effect and contact, nothing is learnt
 HOVER_SETTLE = 1.0  # s in hover before entering the field on its own
 
 
@@ -81,6 +83,7 @@ class FlightCore:
         self.hold_point: tuple | None = None
         self.hold_yaw = 0.0
         self.ground_z: float | None = None
+        self.touchdown = Touchdown()
         self.last_t: float | None = None
         self.last_setpoint: Setpoint | None = None
         self._blend: tuple | None = None  # (guidance of the previous field, start time)
@@ -98,7 +101,7 @@ class FlightCore:
 
     def on_telemetry(self, tel: VehicleTelemetry) -> None:
         self.telemetry = tel
-        self.estimator.set_on_ground(tel.landed)
+        self.estimator.set_on_ground(tel.landed or self.touchdown.t is not None)
         if tel.body_rates is not None:
             self.estimator.add_rates(tel.t, tel.body_rates)
 
@@ -107,9 +110,13 @@ class FlightCore:
         estimate while flying with an unsaturated command."""
         sp = self.last_setpoint
         if (sp is None or sp.saturated or not self.cfg.control.hover_estimation
-                or self.supervisor.mode not in FLYING or self.telemetry.landed):
+                or self.supervisor.mode not in FLYING or self.telemetry.landed
+                or self.touchdown.t is not None):
             return
         est = self.estimator.estimate(t)
+        if (self.supervisor.mode is FlightMode.LAND and self.ground_z is not None
+                and est.position[2] > self.ground_z - LAST_DECIMETRE):
+            return  # the ground, not the model, carries part of the weight here
         R = quat_to_matrix(est.q)
         a_z = float(R[2] @ np.asarray(accel_body, dtype=float)) + G0
         self.hover.update(0.01, sp.thrust, float(R[2, 2]), a_z)
@@ -150,6 +157,8 @@ class FlightCore:
         sp = None
         if self.supervisor.autopilot_landing or mode is FlightMode.CONNECTING:
             sp = None  # the autopilot is in charge: our setpoints would not be trusted
+        elif mode is FlightMode.LAND and self.touchdown.t is not None and self.telemetry.armed:
+            sp = self._spool_down(t, est)
         elif mode in FLYING and ref is not None and self.telemetry.armed:
             sp = self.controller.update(est, ref, self.hover.value, dt, self.drag.value).setpoint
         else:
@@ -172,12 +181,8 @@ class FlightCore:
             sup.go(t, FlightMode.ENTRY, "hover settled: entering the field")
         elif mode is FlightMode.ENTRY and self.trajectory is not None and t >= self.trajectory.t_end:
             sup.go(t, FlightMode.FOLLOW, "on the field")
-        elif (mode is FlightMode.LAND and not sup.autopilot_landing and self.trajectory is not None
-              and t >= self.trajectory.t_end and self.telemetry.landed):
-            actions.append(Action.DISARM)
-            if not self.telemetry.armed:
-                sup.go(t, FlightMode.DISARMED, "landed and disarmed")
-                self.want_flight = False
+        elif mode is FlightMode.LAND and not sup.autopilot_landing and self.trajectory is not None:
+            self._land_end(t, est, actions)
         mode = sup.mode
         if mode is self._phase:
             return
@@ -185,6 +190,7 @@ class FlightCore:
         heading = float(quat_to_euler(np.asarray(est.q))[2])
         if mode is FlightMode.TAKEOFF:
             self.controller.reset()
+            self.touchdown.reset()
             p0 = np.array(est.position)
             p1 = p0 + [0.0, 0.0, -self.cfg.flight.takeoff_altitude]
             self.hold_yaw = heading
@@ -241,11 +247,13 @@ class FlightCore:
         if mode is FlightMode.LAND and self.trajectory is not None:
             if t <= self.trajectory.t_end:
                 return trajectory_reference(self.trajectory, t, m, J, G0)
-            # Past the trajectory: keep descending slowly until the ground stops us.
+            # Past the trajectory: descend slowly to the take-off ground height, no lower
+            # (a floor higher than that stops the vehicle first; touchdown sees it).
             p = list(self.trajectory.sample(self.trajectory.t_end).derivs[0])
-            p[2] += TOUCHDOWN_SPEED * (t - self.trajectory.t_end)
+            floor = self._floor()
+            p[2] = min(p[2] + TOUCHDOWN_SPEED * (t - self.trajectory.t_end), floor)
             return dataclasses.replace(hold_reference(p, self.hold_yaw, m, J, G0),
-                                       velocity=(0.0, 0.0, TOUCHDOWN_SPEED))
+                                       velocity=(0.0, 0.0, TOUCHDOWN_SPEED if p[2] < floor else 0.0))
         if mode is FlightMode.FOLLOW and self.guidance is not None:
             ref = self._follow_reference(t, est, dt)
             if ref is None:
@@ -270,6 +278,47 @@ class FlightCore:
             self._blend = None  # blend over, or the old field undefined here: the new one
             return ref
         return blend_references(ref_old, ref, t - t0, T, self.mass, self.inertia, G0)
+
+    def _floor(self) -> float:
+        """The ground height (NED z, m): where the estimate stood on the ground before the
+        take-off, else the mocap's ground plane (z = 0; Motive's calibration puts it on
+        the floor), for a service that took over a vehicle already flying."""
+        return self.ground_z if self.ground_z is not None else 0.0
+
+    def _land_end(self, t: float, est: Estimate, actions: list) -> None:
+        """Our own landing: touchdown, spool-down, then the disarm. The autopilot's disarm
+        once it reports ON_GROUND; forced (the autopilot's override) only when the mocap
+        shows the vehicle sitting still on the ground for flight.force_disarm_after s."""
+        sup, tel = self.supervisor, self.telemetry
+        past = t >= self.trajectory.t_end
+        sp = self.last_setpoint
+        thrust = sp.thrust if sp is not None else 0.0
+        at_floor = past and thrust <= self.cfg.vehicle.min_thrust + 1e-9
+        if not self.touchdown.update(t, est.position[2], est.position, thrust, at_floor,
+                                     self._floor() if past else None, tel.landed and past):
+            return
+        self.estimator.set_on_ground(True)
+        if not tel.armed:
+            sup.go(t, FlightMode.DISARMED, "landed and disarmed")
+            self.want_flight = False
+            return
+        if not self.touchdown.spooled(t):
+            return
+        if tel.landed:
+            actions.append(Action.DISARM)
+            return
+        moved = float(np.linalg.norm(np.subtract(est.position, self.touchdown.position)))
+        if (t - self.touchdown.t - self.touchdown.spool_s >= self.cfg.flight.force_disarm_after
+                and est.health is Health.FRESH and moved < 0.02):
+            actions.append(Action.FORCE_DISARM)
+
+    def _spool_down(self, t: float, est: Estimate) -> Setpoint:
+        """After touchdown: level at the current heading, no rates, the thrust ramping to 0."""
+        from fields.rotation import euler_to_quat_parts
+
+        heading = float(quat_to_euler(np.asarray(est.q))[2])
+        return Setpoint(euler_to_quat_parts(0.0, 0.0, heading, math), (0.0, 0.0, 0.0),
+                        self.touchdown.thrust(t), 0.0, self.controller.form)
 
     def _idle(self, est: Estimate) -> Setpoint:
         """On the ground (or before control): level at the current heading, idle thrust.

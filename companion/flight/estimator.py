@@ -277,8 +277,12 @@ class Estimator:
         k = f / self.params.mass
         a0, a1 = -k * 2 * (qx * qz + qw * qy), -k * 2 * (qy * qz - qw * qx)
         a2 = self.params.g - k * (1 - 2 * (qx * qx + qy * qy))
-        if self.on_ground:
-            a0, a1, a2 = 0.0, 0.0, min(a2, 0.0)  # normal force and friction
+        if self.on_ground and a2 >= 0.0:
+            # Thrust below the weight on the ground: the contact holds the vehicle (normal
+            # force and friction), no fall, no slide; a wrong position is the poses' to fix.
+            v, a0, a1, a2 = (0.0, 0.0, 0.0), 0.0, 0.0, 0.0
+        elif self.on_ground:
+            a0, a1 = 0.0, 0.0  # lifting off: vertical only until it leaves the ground
         h = 0.5 * dt * dt
         p = (p[0] + v[0] * dt + a0 * h, p[1] + v[1] * dt + a1 * h, p[2] + v[2] * dt + a2 * h)
         v = (v[0] + a0 * dt, v[1] + a1 * dt, v[2] + a2 * dt)

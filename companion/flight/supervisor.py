@@ -34,6 +34,7 @@ class Action:
     START_OFFBOARD = "start_offboard"
     ARM = "arm"
     DISARM = "disarm"
+    FORCE_DISARM = "force_disarm"  # the autopilots' override (param2 21196): sitting still on the ground
     AUTOPILOT_LAND = "autopilot_land"
 
 

@@ -56,6 +56,15 @@ class LockstepSim:
         self.plant = plant or Vehicle(profile=profile, position=tuple(start))
         self.flavour = flavour(profile)
         self.core.set_autopilot(self.flavour)
+        # What the service's preflight sets on the autopilot (e.g. ArduPilot's GUID_OPTIONS
+        # 8, thrust as thrust): a range keeps the plant's value if inside, else its low end.
+        for name, (want, _) in self.flavour.required_params.items():
+            have = self.plant.params[name] if name in self.plant.params else None
+            if isinstance(want, tuple):
+                if have is None or not want[0] <= have <= want[1]:
+                    self.plant.set_param(name, want[0])
+            elif have != want:
+                self.plant.set_param(name, want)
         self.mocap = mocap or MocapModel()
         self.rng = np.random.default_rng(seed)
         self.keep_ticks = keep_ticks
