@@ -108,6 +108,7 @@ class LinkConfig:
     command_timeout: float = opt(0.5, "s", "wait for COMMAND_ACK per try", gt=0)
     set_params: bool = opt(False, "", "set required autopilot parameters instead of refusing")
     heartbeat_timeout: float = opt(1.5, "s", "no autopilot HEARTBEAT for this long: link lost", gt=0)
+    origin: tuple = opt((47.397742, 8.545594, 488.0), "deg, deg, m", "the arena's latitude, longitude (WGS84) and altitude (AMSL), sent as the EKF origin (SET_GPS_GLOBAL_ORIGIN) when the autopilot has none (vision only); the default is PX4 SITL's home, set your own")
 
 
 @dataclass(frozen=True)
@@ -115,6 +116,7 @@ class FlightConfig:
     takeoff_altitude: float = opt(0.5, "m", "hover altitude above the take-off point", gt=0)
     takeoff_speed: float = opt(0.5, "m/s", "mean climb speed", gt=0)
     land_speed: float = opt(0.3, "m/s", "mean descent speed", gt=0)
+    land_timeout: float = opt(30.0, "s", "on SIGTERM, the longest the service's own landing may take to end disarmed; then the vehicle is handed to the autopilot's LAND mode", gt=0)
     force_disarm_after: float = opt(5.0, "s", "after touchdown and spool-down, the autopilot still not reporting the vehicle landed: force the disarm once the mocap has shown it sitting still this long", gt=0)
     entry_point: tuple = opt((), "m", "NED field entry point ([] = ahead of the hover point along the field)")
     auto_follow: bool = opt(True, "", "take off and enter the field without a command")
@@ -272,6 +274,9 @@ def _cross_checks(cfg: Config) -> None:
         raise ConfigError("field.region_min: must be below field.region_max on every axis")
     if any(x <= 0 for x in v.inertia) or any(x <= 0 for x in v.max_rate):
         raise ConfigError("vehicle.inertia / vehicle.max_rate: must be > 0")
+    lat, lon, _ = cfg.link.origin
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise ConfigError("link.origin: latitude must lie in [-90, 90] and longitude in [-180, 180] deg")
 
 
 def load_config(path: str | Path | None) -> Config:

@@ -32,7 +32,8 @@ from pathlib import Path
 from companion.flight.autopilot import Flavour, flavour
 from companion.config import Config
 from companion.flight.core import FlightCore, limits_of
-from companion.flight.supervisor import FLYING
+from companion.adapters.flightlog import STOPPED
+from companion.flight.supervisor import FLYING, Action
 from companion.flight.values import Health, MocapPose, Transition
 from fields.certification import Box, certify
 from fields.field import Field
@@ -47,7 +48,16 @@ log = logging.getLogger("flatfield.companion")
 EX_CONFIG = 78  # sysexits: a configuration (or vehicle set-up) the service cannot fly with
 NEIGHBOUR_PERIOD = 0.2  # s: how often the neighbours' repellers are re-composed
 REISSUE = 1.0  # s: an autopilot action still wanted is asked again after this
-STOP_TIMEOUT = 60.0  # s: most an orderly landing may take after SIGTERM
+BACKOFF_MAX = 8.0  # s: a refused action is asked again after 1, 2, 4, then every 8 s
+ORIGIN_WAIT = 1.0  # s for GPS_GLOBAL_ORIGIN after asking (the autopilots answer at once)
+MAV_CMD_REQUEST_MESSAGE = 512
+MSG_GPS_GLOBAL_ORIGIN = 49
+HANDOVER_WAIT = 10.0  # s for the autopilot to take its LAND mode once asked
+# Exit codes of a stop in flight: 0 the vehicle ended disarmed; the others leave it armed
+# with the autopilot landing it, or (worse) not even that. systemd's TimeoutStopSec (60 s)
+# covers flight.land_timeout (30 s) + HANDOVER_WAIT.
+EXIT_HANDED_OVER = 3
+EXIT_LEFT_ARMED = 4
 HEARTBEAT_WAIT = 30.0  # s: for the autopilot's first HEARTBEAT at start
 
 # Telemetry the core needs, and the rates it asks for (Hz) with SET_MESSAGE_INTERVAL.
@@ -123,6 +133,7 @@ class CompanionService:
         self._boot = clock()
         self._next_state = 0.0
         self._latency_seq: int | None = None
+        self._touchdown_seen: float | None = None
         self._ready = False
         self._composing = False
         self._state_seq = 0
@@ -132,6 +143,9 @@ class CompanionService:
         self._cert_pool: ProcessPoolExecutor | None = None
         self._inflight: set[str] = set()
         self._issued: dict[str, float] = {}
+        self._backoff: dict[str, float] = {}  # action -> s before asking again (refused)
+        self._refusal: dict[str, str] = {}  # action -> the last refusal logged
+        self._prearm_ok: bool | None = None
 
     # -- start-up ---------------------------------------------------------------------
     async def _open(self) -> None:
@@ -149,6 +163,14 @@ class CompanionService:
         self.flightlog = FlightLog(Path(cfg.log.dir), cfg.vehicle.id, cfg.log.keep_flights)
         log.info("flight log in %s", self.flightlog.path)
         self.core = FlightCore(cfg, self.field)
+        if self.flightlog.previous_unclean and self.core.want_flight:
+            # systemd restarts a killed service; if the autopilot has landed the vehicle
+            # meanwhile, taking off again by itself would surprise everyone near it.
+            self.core.want_flight = False
+            text = ("the previous run ended without an orderly stop (killed, crashed or "
+                    "power lost): no take-off without a command")
+            log.warning("%s", text)
+            self.flightlog.event(self.clock(), "start", text, auto_follow=False)
         self._active_spec = self._effective_spec = self.field.to_spec()
         self.link = MavlinkLink(cfg.link, clock=self.clock, tlog=self.flightlog.tlog)
         self.link.on_imu = self._on_imu
@@ -172,11 +194,35 @@ class CompanionService:
             raise ServiceError("preflight: " + "; ".join(problems))
         for msg_id, hz in STREAMS.items():
             self._spawn(self.link.set_message_interval(msg_id, hz))
+        self._spawn(self._ensure_origin())
         await self._open_mocap()
         if cfg.zenoh.enabled:
             await self._open_bridge()
         self.flightlog.event(self.clock(), "start", "service started",
                              autopilot=self.flavour.name, field_version=self.field_version)
+
+    async def _ensure_origin(self) -> None:
+        """A vision-only vehicle has no global origin (no GPS): neither EKF2 nor EKF3
+        uses the forwarded mocap position without one. Ask for GPS_GLOBAL_ORIGIN; if none
+        comes within ORIGIN_WAIT, set the arena's (link.origin) and check it is echoed."""
+        await self.link.command_long(MAV_CMD_REQUEST_MESSAGE, (MSG_GPS_GLOBAL_ORIGIN,))
+        for _ in range(2):
+            t_end = self.clock() + ORIGIN_WAIT
+            while self.link.origin is None and self.clock() < t_end:
+                await asyncio.sleep(0.05)
+            if self.link.origin is not None:
+                break
+            lat, lon, alt = self.cfg.link.origin
+            log.info("no EKF origin from the autopilot: setting link.origin %.7f, %.7f, %.1f m",
+                     lat, lon, alt)
+            self.link.send_gps_global_origin(lat, lon, alt)
+            await self.link.command_long(MAV_CMD_REQUEST_MESSAGE, (MSG_GPS_GLOBAL_ORIGIN,))
+        origin = self.link.origin
+        if origin is None:
+            log.warning("the autopilot has not confirmed an EKF origin (GPS_GLOBAL_ORIGIN)")
+        self.flightlog.event(self.clock(), "origin",
+                             "EKF origin " + (f"{origin[0]:.7f}, {origin[1]:.7f}, {origin[2]:.1f} m"
+                                              if origin else "not confirmed"), origin=origin)
 
     async def _open_mocap(self) -> None:
         if self.cfg.mocap.source == "natnet":
@@ -277,11 +323,10 @@ class CompanionService:
             return EX_CONFIG
         try:
             await self._loop(stop)
-            if self.core.supervisor.mode in FLYING:
-                await self._orderly_stop()
+            code = await self._orderly_stop() if self.core.supervisor.mode in FLYING else 0
         finally:
             await self._close()
-        return 0
+        return code
 
     async def _loop(self, stop: asyncio.Event, until=None) -> None:
         period = 1.0 / self.cfg.control.rate_hz
@@ -342,12 +387,22 @@ class CompanionService:
         self._fuse_inbox()
         core.on_telemetry(self.link.telemetry)
         out = core.tick(t)
+        td = core.touchdown
+        if td.t is not None and td.t != self._touchdown_seen:
+            self._touchdown_seen = td.t
+            self.flightlog.event(td.t, "touchdown", "touchdown: spooling down, then the disarm",
+                                 position=td.position, thrust=td.thrust0)
+            log.info("touchdown at [%s]: spooling down", ", ".join(f"{x:.2f}" for x in td.position))
+        self._watch_prearm()
         for action in out.actions:
             # The supervisor asks for an action on every tick until it sees the result;
-            # one COMMAND_LONG exchange (with its retries) at a time, re-asked at most
-            # once a second after it ended.
-            if action in self._inflight or t - self._issued.get(action, -math.inf) < REISSUE:
+            # one COMMAND_LONG exchange (with its retries) at a time, re-asked once a
+            # second after it ended, or later with backoff after a refusal.
+            wait = self._backoff.get(action, REISSUE)
+            if action in self._inflight or t - self._issued.get(action, -math.inf) < wait:
                 continue
+            if action == Action.ARM and self._prearm_ok is False:
+                continue  # the autopilot says it would refuse: wait for its pre-arm state
             self._inflight.add(action)
             self._issued[action] = t
             cmd, params = self.flavour.action_command(action)
@@ -440,11 +495,40 @@ class CompanionService:
             self._inflight.discard(action)
             self._issued[action] = self.clock()
         text = f"{action}: " + ("accepted" if res.ok else f"not accepted ({res.result}, {res.text})")
-        (log.info if res.ok else log.warning)("command %s", text)
+        if res.ok:
+            self._backoff.pop(action, None)
+            self._refusal.pop(action, None)
+            log.info("command %s", text)
+        else:
+            self._backoff[action] = min(2.0 * self._backoff.get(action, REISSUE / 2), BACKOFF_MAX)
+            # Once per change of reason, not once per retry.
+            (log.debug if self._refusal.get(action) == res.text else log.warning)(
+                "command %s; asking again in %g s", text, self._backoff[action])
+            self._refusal[action] = res.text
         self.flightlog.event(self.clock(), "command", text, accepted=res.ok)
 
-    async def _orderly_stop(self) -> None:
-        """SIGTERM in flight: land (or hold) as configured, then let go."""
+    def _watch_prearm(self) -> None:
+        """The autopilot's pre-arm state (SYS_STATUS MAV_SYS_STATUS_PREARM_CHECK health,
+        when it reports one): an arm is not asked while it fails, and at once when it
+        passes."""
+        ok = self.link.prearm_ok
+        if ok == self._prearm_ok:
+            return
+        if ok is not None:
+            log.info("autopilot pre-arm checks %s", "pass" if ok else "fail: waiting to arm")
+            self.flightlog.event(self.clock(), "prearm", "pass" if ok else "fail", ok=ok)
+        if ok:
+            self._backoff.pop(Action.ARM, None)
+            self._issued.pop(Action.ARM, None)
+        self._prearm_ok = ok
+
+    async def _orderly_stop(self) -> int:
+        """SIGTERM in flight: land (or hold) as configured, then let go; the exit code.
+
+        A landing that has not ended disarmed within flight.land_timeout hands the
+        vehicle to the autopilot's own LAND mode: the service exits only once the vehicle
+        is disarmed (0) or the autopilot has taken LAND (EXIT_HANDED_OVER); if it never
+        does, EXIT_LEFT_ARMED, loudly."""
         t = self.clock()
         how = self.cfg.flight.on_stop
         ok, why = self.core.command(t, how)
@@ -452,12 +536,38 @@ class CompanionService:
         self.flightlog.event(t, "stop", f"stop requested: {how}: {why}")
         if self.notifier is not None:
             self.notifier.stopping()
-        if how != "land" or not ok:
-            return
-        deadline = t + STOP_TIMEOUT
-        done = (lambda: self.core.supervisor.mode not in FLYING
-                or self.clock() > deadline)
-        await self._loop(asyncio.Event(), until=done)
+        if how != "land":
+            return 0  # hold: the operator's choice; the autopilot's offboard loss follows
+        tel = lambda: self.link.telemetry  # noqa: E731
+        sup = self.core.supervisor
+        deadline = t + self.cfg.flight.land_timeout
+        await self._loop(asyncio.Event(), until=lambda: sup.mode not in FLYING
+                         or self.clock() > deadline)
+        if not tel().armed:
+            return 0
+        if not sup.autopilot_landing or tel().in_offboard:
+            text = (f"landing not ended disarmed within {self.cfg.flight.land_timeout:g} s: "
+                    "handing the vehicle to the autopilot's LAND")
+            log.warning("%s", text)
+            self.flightlog.event(self.clock(), "stop", text)
+            self._status(text)
+            self.core.supervisor.hand_over(self.clock(), text)
+            wait = self.clock() + HANDOVER_WAIT
+            await self._loop(asyncio.Event(), until=lambda: sup.mode not in FLYING
+                             or not tel().in_offboard or self.clock() > wait)
+        if not tel().armed:
+            return 0
+        if not tel().in_offboard:
+            text = f"exiting with the vehicle armed in the autopilot's {tel().mode_name}: it lands it"
+            log.warning("%s", text)
+            self.flightlog.event(self.clock(), "stop", text, exit=EXIT_HANDED_OVER)
+            self._status(text)
+            return EXIT_HANDED_OVER
+        text = "exiting with the vehicle ARMED: the autopilot did not take LAND"
+        log.error("%s", text)
+        self.flightlog.event(self.clock(), "stop", text, exit=EXIT_LEFT_ARMED)
+        self._status(text)
+        return EXIT_LEFT_ARMED
 
     # -- helpers -------------------------------------------------------------------------
     def _spawn(self, coro) -> None:
@@ -503,7 +613,7 @@ class CompanionService:
                     await part.close()
         if self.flightlog is not None:
             if self.core is not None:
-                self.flightlog.event(self.clock(), "stop", "service stopped",
+                self.flightlog.event(self.clock(), "stop", STOPPED,
                                      mode=self.core.supervisor.mode.value,
                                      poses=dict(self.core.estimator.counts),
                                      link=dataclasses.asdict(self.link.stats) if self.link else None,

@@ -74,6 +74,9 @@ class ArduPilotCore(AutopilotCore):
         self.att_ctrl.set_gains((p["ATC_ANG_RLL_P"], p["ATC_ANG_PIT_P"], p["ATC_ANG_YAW_P"]), 1.0)
         self.mixer.thrust_curve = p["MOT_THST_EXPO"]
 
+    ORIGIN_TEXT = "EKF3 IMU0 origin set"  # AP_NavEKF3 on SET_GPS_GLOBAL_ORIGIN
+    BOOT_PREARM_TEXT = "PreArm: AHRS: EKF3 still initialising"
+
     def _land_detector(self, t: float, dt: float) -> bool:
         return self._lander.update(dt, self.armed, self._thrust_sp, self.phys.accel,
                                    self._target_tilt())

@@ -66,6 +66,8 @@ class CoreConfig:
     rate_gains: RateGains = RateGains()
     imu_noise: ImuNoise = ImuNoise()
     seed: int = 0
+    land_detector: bool = True  # False: a fault, the land detector never fires in flight
+    prearm_delay: float = 0.0  # s after boot that the pre-arm checks fail (EKF initialising)
 
 
 class AutopilotCore(abc.ABC):
@@ -97,6 +99,9 @@ class AutopilotCore(abc.ABC):
         self._has_flown = False
         self._landed_since: float | None = physics.t if physics.landed else None
         self.detected_landed = physics.landed  # the land detector's verdict, not the contact
+        # The EKF's global origin (lat, lon deg; alt m): none on a vision-only vehicle
+        # until SET_GPS_GLOBAL_ORIGIN gives one.
+        self.origin: tuple | None = None
         # Inner-loop demand, written by the profile's guidance: an attitude (with body-rate
         # feed-forward) or, when _q_sp is None, a body-rate setpoint; collective thrust.
         self._q_sp: tuple | None = (physics.qw, physics.qx, physics.qy, physics.qz)
@@ -227,13 +232,22 @@ class AutopilotCore(abc.ABC):
         return err
 
     # ---- arming ------------------------------------------------------------------------
+    def prearm_failure(self) -> str | None:
+        """Why arming would be refused now (the pre-arm checks), or None."""
+        t = self.phys.t
+        if t < self.cfg.prearm_delay:
+            return self.BOOT_PREARM_TEXT
+        return self._prearm_failure(t)
+
+    BOOT_PREARM_TEXT = "Arming denied: EKF still initialising"
+
     def _arm_disarm(self, t: float, cmd: Command) -> CommandAck:
         arm = cmd.params[0] > 0.5
         force = abs(cmd.params[1] - ARM_FORCE_MAGIC) < 0.5
         if arm:
             if self.armed:
                 return CommandAck(cmd.command, MavResult.ACCEPTED)
-            why = None if force else self._prearm_failure(t)
+            why = None if force else self.prearm_failure()
             if why is not None:
                 return CommandAck(cmd.command, self._arm_refused_result(), why)
             self.armed, self._armed_at, self._has_flown = True, t, False
@@ -254,6 +268,18 @@ class AutopilotCore(abc.ABC):
         self.phys.commands = (0.0, 0.0, 0.0, 0.0)
         self._on_disarm()
         self.say(Severity.INFO, f"Disarmed ({reason})")
+
+    ORIGIN_TEXT = "EKF origin set"
+
+    def set_origin(self, lat: float, lon: float, alt: float) -> bool:
+        """SET_GPS_GLOBAL_ORIGIN; out-of-range values are ignored (False)."""
+        if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and math.isfinite(alt)):
+            return False
+        first = self.origin is None
+        self.origin = (lat, lon, alt)
+        if first:
+            self.say(Severity.INFO, self.ORIGIN_TEXT)
+        return True
 
     def say(self, severity: Severity, text: str) -> None:
         self._texts.append(StatusText(severity, text[:50]))
@@ -284,7 +310,10 @@ class AutopilotCore(abc.ABC):
     def _landed_bookkeeping(self, t: float) -> None:
         if not self.phys.landed and self.armed:
             self._has_flown = True
-        self.detected_landed = landed = self._land_detector(t, self._outer_dt)
+        landed = self._land_detector(t, self._outer_dt)
+        if not self.cfg.land_detector and self.armed and self._has_flown:
+            landed = False
+        self.detected_landed = landed
         if not landed:
             self._landed_since = None
         elif self._landed_since is None:

@@ -71,6 +71,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--mocap-clock-jump", type=float, nargs=2, action="append", default=[],
       metavar=("AT", "STEP"), help="from plant time AT the mocap server's timestamps read STEP "
       "seconds off and frame numbers restart; repeatable")
+    a("--prearm-delay", type=float, default=0.0, metavar="S",
+      help="the pre-arm checks fail for the first S seconds of plant time (an EKF initialising)")
+    a("--no-land-detector", action="store_true",
+      help="fault: the autopilot's land detector never fires once the vehicle has flown")
     a("--speedup", type=float, default=1.0, metavar="X",
       help="plant time runs X times faster than the wall clock (default 1)")
     a("--physics-rate", type=float, default=1000.0, metavar="HZ", help="physics rate (1000)")
@@ -103,7 +107,8 @@ def config_from_args(args: argparse.Namespace) -> PlantConfig:
     return PlantConfig(autopilot=args.autopilot, vehicles=args.vehicles, mavlink=args.mavlink,
                        natnet=natnet, physics_rate_hz=args.physics_rate, speedup=args.speedup,
                        truth_path=args.truth, truth_rate_hz=args.truth_rate,
-                       signing_key=args.signing_key, core=CoreConfig(seed=args.seed))
+                       signing_key=args.signing_key, core=CoreConfig(seed=args.seed, prearm_delay=args.prearm_delay,
+                                                        land_detector=not args.no_land_detector))
 
 
 async def _main(cfg: PlantConfig) -> None:

@@ -97,6 +97,7 @@ class MavlinkEndpoint:
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
             mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: self._attitude_target,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
         }
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
@@ -113,6 +114,7 @@ class MavlinkEndpoint:
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
             "SETUP_SIGNING": self._on_setup_signing,
+            "SET_GPS_GLOBAL_ORIGIN": self._on_set_gps_global_origin,
         }
 
     def set_signing_key(self, key: bytes | None) -> None:
@@ -250,6 +252,13 @@ class MavlinkEndpoint:
         ack = self.vehicle.command(Command(176, params + (0.0,) * 4, msg.get_srcSystem(),
                                            msg.get_srcComponent(), msg.target_system))
         self._ack(176, ack.result, ack.text, msg.get_srcSystem(), msg.get_srcComponent())
+
+    def _on_set_gps_global_origin(self, msg) -> None:
+        if msg.target_system not in (0, self.vehicle.sysid):
+            return
+        if self.vehicle.core.set_origin(msg.latitude * 1e-7, msg.longitude * 1e-7,
+                                        msg.altitude * 1e-3):
+            self._gps_global_origin()  # both autopilots publish the new origin
 
     def _on_timesync(self, msg) -> None:
         if msg.tc1 == 0:  # a request: answer with our clock (ns since boot), ts1 mirrored
@@ -411,8 +420,11 @@ class MavlinkEndpoint:
         est = self.vehicle.core.estimate()
         sensors = SENSORS | (mavlink.MAV_SYS_STATUS_SENSOR_VISION_POSITION
                              if est.position is not None else 0)
-        self._emit(self._tx.sys_status_encode(sensors, sensors, sensors, 250, 16200, 1500, 90,
-                                              0, 0, 0, 0, 0, 0))
+        # Both autopilots report their pre-arm checks as a sensor: healthy when they pass.
+        prearm = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        health = sensors | (prearm if self.vehicle.core.prearm_failure() is None else 0)
+        self._emit(self._tx.sys_status_encode(sensors | prearm, sensors | prearm, health, 250,
+                                              16200, 1500, 90, 0, 0, 0, 0, 0, 0))
 
     def _extended_sys_state(self) -> None:
         self._emit(self._tx.extended_sys_state_encode(0, int(self.vehicle.core.landed_state())))
@@ -444,6 +456,13 @@ class MavlinkEndpoint:
         a = self.vehicle.core.attitude_target()
         self._emit(self._tx.attitude_target_encode(self._ms(), a.type_mask, a.q, *a.body_rates,
                                                    a.thrust))
+
+    def _gps_global_origin(self) -> None:
+        o = self.vehicle.core.origin
+        if o is None:
+            return  # no origin: the autopilots send nothing
+        self._emit(self._tx.gps_global_origin_encode(int(round(o[0] * 1e7)), int(round(o[1] * 1e7)),
+                                                     int(round(o[2] * 1e3)), int(self.vehicle.t * 1e6)))
 
     def _autopilot_version(self) -> None:
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT

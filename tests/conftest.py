@@ -15,9 +15,9 @@ import pytest
 # failsafe); two lanes fit beside a busy core. The lanes hold about equal flight time.
 FLIGHT_LANES = {
     "test_faults.py": "flights-a", "test_plant_mavlink.py": "flights-a",
-    "test_service_notify.py": "flights-a",
+    "test_service_notify.py": "flights-a", "test_landing_flights.py": "flights-a",
     "test_fleet.py": "flights-b", "test_e2e.py": "flights-b", "test_faults_zenoh.py": "flights-b",
-    "test_soak.py": "flights-b", "test_security.py": "flights-b",
+    "test_soak.py": "flights-b", "test_security.py": "flights-b", "test_bringup.py": "flights-b",
 }
 
 

@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from companion.config import Config, ConfigError, config_from_dict
-from companion.lab.demo import _spawn, _stop, free_port, read_truth
+from companion.lab.demo import _clock_offset, _spawn, _stop, free_port, read_truth
 from companion.adapters.flightlog import read_flight
 from companion.lab.loopback import solo
 from realtime import STALL_S, wait_for_mode
@@ -39,8 +39,8 @@ def _on_field(v) -> None:
 def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
     """The service is killed (SIGKILL: no clean-up) while following; the autopilot runs
     its offboard-loss failsafe; a restarted service finds the vehicle armed and airborne
-    and takes over in hold -- never a second take-off, never a fall. The killed run's
-    flight log reads back to within a second of the kill."""
+    and takes over in hold, or landed and waits for a command -- never a second take-off,
+    never a fall. The killed run's flight log reads back to within a second of the kill."""
     argv = [sys.executable, "-m", "companion", "companion", "--config", str(tmp_path / "uav1.toml")]
     with solo(tmp_path) as v:
         _on_field(v)
@@ -60,16 +60,25 @@ def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
     assert "follow" in set(killed.mode)
     assert t_kill - killed.t[-1] < 1.0  # at most the last second lost
     reasons = [e.fields.get("reason", "") for e in restarted.events if e.kind == "transition"]
-    assert any("airborne" in r and "hold" in r for r in reasons), reasons
     assert "takeoff" not in set(restarted.mode)
     # The vision the autopilot fuses was forwarded by the killed service, so how long
-    # the restart takes decides what PX4 does meanwhile: hold, or land for want of a
-    # position. Either way it comes down under control -- no fall, no second take-off.
+    # the restart takes (a busy machine: longer) decides what PX4 does meanwhile: hold,
+    # or land for want of a position. Still flying when the restarted service met it: it
+    # takes over in hold; landed: it waits for a command (the killed run had no orderly
+    # stop). Either way no fall, no second take-off.
     truth = read_truth(tmp_path / "truth.csv")
+    t_plant0 = _clock_offset(truth, restarted, 0.0)
+    met = restarted.t[0] - t_plant0  # plant time of the restarted service's first tick
+    airborne = not truth.landed[np.searchsorted(truth.t, met)]
+    if airborne:
+        assert any("airborne" in r and "hold" in r for r in reasons), reasons
+    else:
+        starts = [e.text for e in restarted.events if e.kind == "start"]
+        assert any("no take-off without a command" in x for x in starts), starts
     vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
     assert np.max(vz) < 1.0  # m/s down
-    print(f"killed run: last tick {t_kill - killed.t[-1]:.2f} s before the kill; restarted run: "
-          f"{[r for r in reasons if 'airborne' in r][0]!r}")
+    print(f"killed run: last tick {t_kill - killed.t[-1]:.2f} s before the kill; restarted run "
+          f"met the vehicle {'airborne' if airborne else 'landed'}: {reasons[:2]!r}")
 
 
 _values = st.recursive(
@@ -207,7 +216,6 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_
     # The forwarded vision rides the same link: in the long cut PX4 loses its position
     # too and its failsafe lands the vehicle without one (level, descending, drifting
     # with the speed it had). Whatever the autopilot chose, it came down gently.
-    from companion.lab.demo import _clock_offset
 
     truth = read_truth(tmp_path / "truth.csv")
     vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
@@ -226,7 +234,6 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
     multicast group at 5x the frame rate with NaN and denormalised quaternions, a wrong
     rigid-body id, single 1 m jumps, a frozen (repeated) frame and absurd timestamps.
     The flight goes on in the field, no failsafe, each kind counted."""
-    from companion.lab.demo import _clock_offset
     from fields.paper import CENTRE, RADIUS, radial_error
     from sitl_plant.natnet import MocapFrame, RigidBodySample, encode_frame, ned_to_motive
 
@@ -293,7 +300,6 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
 def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path):
     """20 % of MAVLink datagrams lost each way, 10 % duplicated, 10 % reordered, for 8 s
     while following: no failsafe, still following, tracking held (truth)."""
-    from companion.lab.demo import _clock_offset
     from fields.paper import radial_error
 
     with _relayed(tmp_path) as (_, relay):
@@ -391,7 +397,6 @@ def test_one_second_mocap_outage_holds_lands_and_the_estimate_recovers(tmp_path)
     """No mocap frame for 1 s while following: coasting (0.15 s) -> hold on the estimate,
     lost (0.5 s) -> the autopilot lands; once frames are back the estimate is fresh
     again within a frame or two, and the landing finishes under control."""
-    from companion.lab.demo import _clock_offset
 
     rec, truth = _fly(tmp_path, ("--mocap-outage", str(T_FAULT), "1"), seconds=T_FAULT + 8.0)
     t0 = _clock_offset(truth, rec, 0.0)  # companion time of plant t = 0
@@ -417,7 +422,6 @@ def test_one_second_mocap_outage_holds_lands_and_the_estimate_recovers(tmp_path)
 def test_permanent_mocap_loss_lands_blind_and_disarms(tmp_path):
     """The mocap goes away for good while following: hold, then the autopilot's land;
     PX4 descends without a position; touch-down, disarm, and the service stays up."""
-    from companion.lab.demo import _clock_offset
 
     rec, truth = _fly(tmp_path, ("--mocap-outage", str(T_FAULT), "inf"),
                       seconds=T_FAULT + 8.0)
@@ -439,7 +443,6 @@ def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(tmp_path)
     """Motive restarted (timestamps back to 0, frame numbers from 1) and later its host's
     clock stepped a day forward, while following: poses are timed by arrival, so the
     flight goes on, no failsafe, no pose lost to either."""
-    from companion.lab.demo import _clock_offset
     from fields.paper import radial_error
 
     rec, truth = _fly(tmp_path, ("--mocap-clock-jump", str(T_FAULT), str(-T_FAULT),
@@ -468,7 +471,6 @@ def test_pilot_mode_switch_from_a_ground_station_is_not_fought(tmp_path):
     offboard again; the autopilot holds the vehicle where it took over."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    from companion.lab.demo import _clock_offset
 
     gcs = mavlink.MAVLink(None, 255, 190)
     loiter = gcs.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,

@@ -124,6 +124,9 @@ class FlightLog:
         self.root.mkdir(parents=True, exist_ok=True)
         previous = list_flights(self.root, vehicle_id)
         self.number = (previous[-1][0] + 1) if previous else 1
+        # The last run of this vehicle's service did not stop in order (killed, crashed,
+        # power lost): its log has no closing "stop" event.
+        self.previous_unclean = bool(previous) and not ended_in_order(previous[-1][1])
         started = clock()
         stamp = time.strftime("%Y%m%dT%H%M%S", time.gmtime(started))
         self.path = self.root / f"{vehicle_id}-{stamp}-{self.number}"
@@ -255,6 +258,29 @@ def list_flights(root: Path | str, vehicle_id: str) -> list[tuple[int, Path]]:
             if m and m["vid"] == vehicle_id and p.is_dir():
                 out.append((int(m["n"]), p))
     return sorted(out)
+
+
+STOPPED = "service stopped"  # the text of the last event of a run that stopped in order
+
+
+def ended_in_order(folder: Path | str) -> bool:
+    """Whether the flight in ``folder`` ends with the service's closing stop event
+    (read from the last 64 kB of its events)."""
+    path = Path(folder) / "events.jsonl"
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, path.stat().st_size - 65536))
+            tail = f.read().decode("utf-8", errors="replace")
+    except OSError:
+        return False
+    for line in reversed(tail.splitlines()):
+        try:
+            e = json.loads(line)
+        except ValueError:
+            continue
+        if e.get("kind") == "stop" and e.get("text") == STOPPED:
+            return True
+    return False
 
 
 # ---- reading ------------------------------------------------------------------------------

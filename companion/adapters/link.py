@@ -318,6 +318,8 @@ class MavlinkLink:
         self.on_telemetry: Callable[[VehicleTelemetry], None] | None = None
         self.on_imu: Callable[[float, Vec3], None] | None = None
         self.on_status_text: Callable[[int, str], None] | None = None
+        self.origin: tuple | None = None  # GPS_GLOBAL_ORIGIN (lat, lon deg; alt m) once heard
+        self.prearm_ok: bool | None = None  # SYS_STATUS pre-arm check health (None: unreported)
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat,
             "ATTITUDE": self._on_attitude,
@@ -326,6 +328,7 @@ class MavlinkLink:
             "LOCAL_POSITION_NED": self._on_local_position,
             "EXTENDED_SYS_STATE": self._on_extended_sys_state,
             "SYS_STATUS": self._on_sys_status,
+            "GPS_GLOBAL_ORIGIN": self._on_gps_global_origin,
             "STATUSTEXT": self._on_status_text,
             "COMMAND_ACK": self._on_command_ack,
             "PARAM_VALUE": self._on_param_value,
@@ -565,6 +568,14 @@ class MavlinkLink:
     def _on_sys_status(self, msg, t: float) -> None:
         mv = msg.voltage_battery  # mV, UINT16_MAX = unknown
         self._update(t, battery_v=None if mv == 0xFFFF else mv / 1000.0)
+        bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        if msg.onboard_control_sensors_present & bit:
+            self.prearm_ok = bool(msg.onboard_control_sensors_health & bit)
+
+    def _on_gps_global_origin(self, msg, t: float) -> None:
+        lat, lon, alt = msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3
+        if -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0:
+            self.origin = (lat, lon, alt)
 
     def _vector_ok(self, values) -> bool:
         if _finite(*values):
@@ -648,6 +659,13 @@ class MavlinkLink:
         return self._send(self._mav.set_attitude_target_encode(
             int(time_boot_ms) & 0xFFFFFFFF, self.cfg.system_id, AUTOPILOT_COMPID, type_mask,
             [float(c) for c in q], roll_rate, pitch_rate, yaw_rate, thrust))
+
+    def send_gps_global_origin(self, lat: float, lon: float, alt: float) -> bytes:
+        """SET_GPS_GLOBAL_ORIGIN: the EKF's origin (deg WGS84, m AMSL), which a
+        vision-only vehicle never gets from a GPS."""
+        return self._send(self._mav.set_gps_global_origin_encode(
+            self.cfg.system_id, int(round(lat * 1e7)), int(round(lon * 1e7)),
+            int(round(alt * 1e3)), int(time.time() * 1e6)))
 
     def send_vision(self, pose: MocapPose, kind: str = "vision") -> bytes:
         """Forward a mocap pose (NED, [w, x, y, z] body-to-NED) to the autopilot's EKF.

@@ -106,6 +106,8 @@ class Supervisor:
             if self.autopilot_landing:
                 if not tel.armed:
                     self.go(t, FlightMode.DISARMED, "autopilot landed and disarmed")
+                elif tel.in_offboard:
+                    actions.append(Action.AUTOPILOT_LAND)  # not taken yet: ask again
                 return actions
             if tel.in_offboard:
                 self._engaged = True
@@ -136,6 +138,12 @@ class Supervisor:
         elif not self.inside_fence(est.position):
             p = ", ".join(f"{c:.2f}" for c in est.position)
             self.go(t, FlightMode.HOLD, f"geofence breach at [{p}]: hold", failsafe=True)
+
+    def hand_over(self, t: float, why: str) -> None:
+        """Give the landing to the autopilot's own LAND mode (it is asked for until the
+        autopilot leaves offboard); the machine then only waits for the disarm."""
+        self.go(t, FlightMode.LAND, why, failsafe=True)  # no transition if landing already
+        self.autopilot_landing = True
 
     def request(self, t: float, command: str) -> tuple[bool, str]:
         """An operator command (arm/takeoff, follow, hold, land). Returns (accepted, why).

@@ -17,6 +17,7 @@ import contextlib
 import json
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -213,6 +214,9 @@ def run_demo(opts: DemoOptions, log=print) -> dict:
     """Fly the demo; returns the summary (also written to summary.json)."""
     out = opts.out
     out.mkdir(parents=True, exist_ok=True)
+    # Each demo is a new session: an earlier demo's flights (one killed, say, which would
+    # keep this service from taking off by itself) are not this one's.
+    shutil.rmtree(out / "flights", ignore_errors=True)
     ports = {"mavlink": free_port(), "plant_local": free_port(), "natnet": free_port(),
              "natnet_data": free_port(), "zenoh": free_port(socket.SOCK_STREAM)}
     cfg = config_from_dict(_config(opts, ports, out))
