@@ -9,10 +9,12 @@ import threading
 import pytest
 
 # Real-time flights (a service and a plant process, about 45 % of a core together, plus
-# the test) run in two serial lanes, each lane on one xdist worker, beside the CPU-bound
-# tests on the others (pyproject: -n 3 --dist loadgroup). Three flights at once on a
-# 2-core machine starve each other (measured: a 180 ms mocap stall, a coasting
-# failsafe); two lanes fit beside a busy core. The lanes hold about equal flight time.
+# the test) run in two serial lanes, each lane on one of the two xdist workers
+# (pyproject: -n 2 --dist loadgroup); the lockstep and unit tests fill in around them.
+# A third worker running lockstep beside both lanes starved the flights on a 2-core
+# machine (measured: 2-6 of ~470 tests failing per run on mocap gaps over 150 ms and
+# control rates under 90 %, against 1 with two workers). The lanes hold about equal
+# flight time.
 FLIGHT_LANES = {
     "test_faults.py": "flights-a", "test_plant_mavlink.py": "flights-a",
     "test_service_notify.py": "flights-a", "test_landing_flights.py": "flights-a",

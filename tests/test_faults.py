@@ -325,11 +325,28 @@ def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path)
 
 
 def _fly(tmp_path, plant_args=(), mocap=None, seconds=20.0):
-    """Plant + companion processes for `seconds`; returns (flight record, truth)."""
+    """Plant + companion processes until `seconds` of plant time (faults the plant
+    schedules are in plant time; a busy machine starts the processes later); returns
+    (flight record, truth)."""
     with solo(tmp_path, {"mocap": mocap} if mocap else None, plant_args) as v:
-        time.sleep(seconds)
+        deadline = time.monotonic() + seconds + 60.0
+        while _plant_time(v.truth) < seconds and time.monotonic() < deadline:
+            assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+            time.sleep(0.2)
         assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
     return read_flight(next(v.flights.glob("uav1-*"))), read_truth(v.truth)
+
+
+def _plant_time(truth_csv) -> float:
+    """The plant time (s) of the last ground-truth row on disk (flushed once a second)."""
+    try:
+        with open(truth_csv, "rb") as f:
+            f.seek(0, 2)
+            f.seek(max(0, f.tell() - 4096))
+            lines = f.read().decode(errors="replace").splitlines()
+        return float(lines[-2].split(",", 1)[0]) if len(lines) > 2 else 0.0
+    except (OSError, ValueError):
+        return 0.0
 
 
 @pytest.mark.timeout(120)
@@ -441,7 +458,7 @@ def test_permanent_mocap_loss_lands_blind_and_disarms(tmp_path):
 @pytest.mark.timeout(120)
 def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(tmp_path):
     """Motive restarted (timestamps back to 0, frame numbers from 1) and later its host's
-    clock stepped a day forward, while following: poses are timed by arrival, so the
+    clock stepped a day forward, while following: a clock step re-anchors the pose times on the arrival, so the
     flight goes on, no failsafe, no pose lost to either."""
     from fields.paper import radial_error
 

@@ -93,7 +93,11 @@ def test_unicast_poses_match_plant_truth_and_the_right_body_is_picked(version):
         seqs = [p.seq for p in poses]
         assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # none lost, in order
         assert all(p.tracking_valid and p.mean_error > 0 for p in poses)
-        assert all(p.t == pytest.approx(p.t_arrival - 0.004, abs=1e-12) for p in poses)
+        # Timed by Motive's stamps on the least delayed arrival (FrameClock): never later
+        # than arrival - latency, and spaced as the frames were exposed (120 Hz).
+        assert all(p.t <= p.t_arrival - 0.004 + 1e-9 for p in poses)
+        assert all(p.t > p.t_arrival - 0.004 - 0.05 for p in poses)
+        assert np.diff([p.t for p in poses[len(poses) // 2:]]) == pytest.approx(1 / 120, abs=2e-3)
         span = poses[-1].t_arrival - poses[0].t_arrival
         rate = (len(poses) - 1) / span
         print(f"NatNet {version}: {len(poses)} poses in {elapsed:.2f} s, {rate:.1f} Hz")
@@ -343,3 +347,27 @@ def test_axes_hand_computed_cases():
                                                                    (0.9, 0.1, 0.2, 0.3))
     with pytest.raises(ValueError):
         axes_matrix("x_up")
+
+
+def test_frame_clock_takes_out_delivery_delays_and_follows_clock_steps():
+    """Frames delayed by a busy host (0-40 ms, in bursts) are timed as if undelayed;
+    a Motive restart (timestamps back to 0) or a host clock step re-anchors at once."""
+    from companion.adapters.natnet import FrameClock
+
+    rng = np.random.default_rng(3)
+    fc = FrameClock()
+    base = 100.0  # local clock - Motive clock, s
+    err = []
+    for k in range(1200):  # 10 s at 120 Hz
+        stamp = k / 120.0
+        delay = 0.004 + (rng.uniform(0.0, 0.04) if (k // 30) % 3 == 0 else 0.0)
+        err.append(fc.arrival(stamp, stamp + base + delay) - (stamp + base + 0.004))
+    err = np.array(err[120:])  # after the first second (the window filling)
+    print(f"frame clock: error max {np.abs(err).max() * 1e3:.2f} ms against arrival delays up to 40 ms")
+    assert np.abs(err).max() < 1e-9
+    # A frame 40 ms late is timed as undelayed (by its arrival it would be 36 ms off).
+    assert fc.arrival(10.0, 10.0 + base + 0.04) == pytest.approx(10.0 + base + 0.004, abs=1e-9)
+    # Motive restarted: timestamps from 0 again, the arrival goes on.
+    t = fc.arrival(0.0, 10.0 + base + 0.004)
+    assert t == pytest.approx(10.0 + base + 0.004, abs=1e-9)
+    assert fc.arrival(math.nan, 123.0) == 123.0

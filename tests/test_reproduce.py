@@ -12,7 +12,9 @@ pytestmark = pytest.mark.timeout(300)
 
 
 def test_reproduce_every_row_passes(tmp_path, capsys):
-    rc = main(["reproduce", "--out", str(tmp_path), "--seed", "0"])
+    # One process: the suite's xdist workers already use every core, and two more here
+    # would starve the real-time flights running beside this test.
+    rc = main(["reproduce", "--out", str(tmp_path), "--seed", "0", "--jobs", "1"])
     out = capsys.readouterr().out
     print(out)
     res = json.loads((tmp_path / "results.json").read_text())

@@ -27,6 +27,7 @@ import math
 import socket
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -404,12 +405,42 @@ class _Protocol(asyncio.DatagramProtocol):
         self.receiver.counters.send_errors += 1
 
 
+class FrameClock:
+    """When a frame's data arrived, had nothing delayed it: Motive's timestamp (s) plus
+    the smallest (arrival - timestamp) seen over the last ``window`` s, the least
+    delayed frame. A busy host delivers frames late and in bursts (measured: tens of ms
+    on a loaded 2-core machine); stamped by arrival, a late pose is taken for a newer
+    one, and at 1.4 m/s 20 ms is 28 mm, which the estimator's gate rejects as an
+    outlier. A step of (arrival - timestamp) beyond ``step`` s (Motive restarted, its
+    host's clock stepped, a frame with an absurd timestamp) re-anchors at once, so the
+    time falls back to the arrival."""
+
+    def __init__(self, window: float = 2.0, step: float = 0.25) -> None:
+        self.window, self.step = window, step
+        self._mins: deque[tuple[float, float]] = deque()  # (arrival, offset), offsets rising
+
+    def arrival(self, stamp: float, arrival: float) -> float:
+        d = arrival - stamp
+        if not math.isfinite(d):
+            return arrival
+        mins = self._mins
+        if mins and abs(d - mins[0][1]) > self.step:
+            mins.clear()  # a clock step: this frame is the new anchor
+        while mins and mins[-1][1] >= d:
+            mins.pop()
+        mins.append((arrival, d))
+        while mins[0][0] < arrival - self.window:
+            mins.popleft()
+        return stamp + mins[0][1]
+
+
 class NatNetReceiver:
     """Receives the NatNet stream and hands the configured rigid body on as MocapPose.
 
     on_pose is called on the event loop for every frame that carries rigid body
-    ``cfg.rigid_body``: position/attitude in NED (cfg.axes), t = arrival - cfg.latency on
-    ``clock`` (the companion's monotonic clock), seq = frame number, and the frame's own
+    ``cfg.rigid_body``: position/attitude in NED (cfg.axes), t = the undelayed arrival
+    (:class:`FrameClock`) - cfg.latency on ``clock`` (the companion's monotonic clock),
+    seq = frame number, and the frame's own
     tracking flag and mean error (an untracked pose is passed on flagged; the estimator
     decides). Malformed packets are counted and logged, never fatal."""
 
@@ -428,6 +459,7 @@ class NatNetReceiver:
         self._task: asyncio.Task | None = None
         self._last_packet = -math.inf
         self._warned_missing = False
+        self._clock_map = FrameClock()
 
     @property
     def version(self) -> tuple[int, int] | None:
@@ -569,7 +601,8 @@ class NatNetReceiver:
         if not body.tracking_valid:
             c.not_tracked += 1
         p, q = to_ned(body.position, body.q_xyzw, self.cfg.axes)
-        pose = MocapPose(t_arrival - self.cfg.latency, p, q, frame.frame_number,
+        t_data = self._clock_map.arrival(frame.timestamp, t_arrival)
+        pose = MocapPose(t_data - self.cfg.latency, p, q, frame.frame_number,
                          body.tracking_valid, body.mean_error, t_arrival)
         c.poses += 1
         try:

@@ -65,10 +65,13 @@ class Fleet:
 
 @contextlib.contextmanager
 def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dict | None = None,
-          region=((-1.5, -1.5, -1.0), (2.5, 3.5, -0.2)), physics_hz: float = 1000.0):
+          region=((-1.5, -1.5, -1.0), (2.5, 3.5, -0.2)), physics_hz: float = 500.0):
     """Start the router, the plant (len(specs) vehicles) and one companion per spec
     (its first field); yields a :class:`Fleet`; stops the companions with SIGTERM (they
-    land), then the plant and the router."""
+    land), then the plant and the router. One plant process steps every vehicle: at
+    1000 Hz three of them take most of a core and, on a busy 2-core machine, fall behind
+    real time (measured: 160 ms without a mocap frame, a coasting failsafe); 500 Hz is
+    still twice the emulated autopilots' 250 Hz inner loop."""
     n = len(specs)
     mav, local = consecutive_ports(n), consecutive_ports(n)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as a, \
