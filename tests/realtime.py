@@ -16,10 +16,11 @@ from pathlib import Path
 STALL_S = 0.25
 
 # Ticks per second the loop must hold over a window of seconds: it never bursts to
-# catch up (a late tick moves the schedule), so lost time is lost ticks; 10 % is what a
-# few stalls of STALL_S in 5 s cost at most, and a loop at 100 Hz in place of 200 Hz
-# (a spin or timer defect) still fails it.
-RATE_FLOOR = 0.9
+# catch up (a late tick moves the schedule), so time lost to a busy machine is lost
+# ticks (measured on a loaded 2-core CI run: down to 84 % of 100 Hz with three services
+# and a three-vehicle plant). What must fail does: a loop that waits on a certification
+# (20 ms, 20 a second: 40 % lost) or runs at 100 Hz in place of 200 (50 %).
+RATE_FLOOR = 0.75
 
 # The flight log's events reach the disk every FLUSH_INTERVAL (0.5 s): a test waiting
 # for one polls at a tenth of that.

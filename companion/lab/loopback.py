@@ -98,6 +98,11 @@ def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dic
             cfg = config_from_dict({
                 "vehicle": {"id": vid},
                 "control": {"rate_hz": rate_hz},
+                # Three services, a plant stepping three vehicles and a router on a 2-core
+                # machine: mocap gaps of 150-200 ms are that machine's (measured), and a
+                # coasting hold at 0.15 s would end the fleet's flight for a reason that is
+                # not what a fleet test looks at. The solo fault tests keep the default.
+                "estimator": {"coast_after": 0.3},
                 "link": {"url": f"udpin:127.0.0.1:{mav + i}", "system_id": 1 + i},
                 "mocap": {"command_port": natnet, "data_port": data, "rigid_body": 1 + i},
                 "zenoh": {"mode": "client", "connect": f.router, **(zenoh or {})},
