@@ -55,7 +55,9 @@ def test_sigterm_lands_touches_down_and_disarms(tmp_path, autopilot):
     assert td, [e.text for e in rec.events][-10:]
     # Where it stood before the take-off: the first fresh estimate (the service's ground).
     ground = rec.est_position[np.flatnonzero(rec.est_health == "fresh")[0], 2]
-    after_td = rec.t >= td[0].t
+    # On the ground: the ticks after the one that declared the touchdown (that tick's row
+    # holds the estimate it was declared from, before the contact holds the velocity).
+    after_td = rec.t > td[0].t
     flying = (rec.mode == "follow") | (rec.mode == "hover")
     hover = rec.extra["hover_thrust"]
     landing = rec.t >= stop.t
