@@ -27,6 +27,9 @@ class AirframeConfig:
     drag_linear / drag_quadratic: body-frame translational drag, N/(m/s) and N/(m/s)^2
         per axis, applied to the air-relative velocity.
     wind_ned: constant wind velocity, NED, m/s.
+    platforms: the floor around it: raised flat boxes (north_min, north_max, east_min,
+        east_max, height), m, height of the top above the ground plane z = 0 (a landing
+        pad, a table, a stage); only their tops are modelled, not their sides.
     """
 
     mass: float = 0.8
@@ -40,6 +43,7 @@ class AirframeConfig:
     drag_linear: tuple[float, float, float] = (0.10, 0.10, 0.15)
     drag_quadratic: tuple[float, float, float] = (0.02, 0.02, 0.04)
     wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    platforms: tuple[tuple[float, float, float, float, float], ...] = ()
     gravity: float = GRAVITY
     # Motor positions (x, y) in body FRD, m, and spin sign (+1 CCW seen from above, whose
     # reaction torque is +z FRD, i.e. nose right), in PX4 motor order.
@@ -59,6 +63,18 @@ class AirframeConfig:
                 (d, d, 1.0), (-d, -d, 1.0), (d, -d, -1.0), (-d, d, -1.0)))
         if len(self.motor_layout) != 4:
             raise ValueError("airframe: exactly four motors are modelled")
+        for box in self.platforms:
+            if len(box) != 5 or not (box[0] < box[1] and box[2] < box[3] and box[4] > 0):
+                raise ValueError(f"platform {box}: need north_min < north_max, east_min < "
+                                 "east_max and a height > 0 (m)")
+
+    def floor_z(self, north: float, east: float) -> float:
+        """The floor's NED z (m) under (north, east): the highest platform top there, else 0."""
+        z = 0.0
+        for n0, n1, e0, e1, h in self.platforms:
+            if n0 <= north <= n1 and e0 <= east <= e1 and -h < z:
+                z = -h
+        return z
 
     @property
     def hover_thrust(self) -> float:

@@ -13,6 +13,7 @@ import asyncio
 import logging
 import signal
 
+from .airframe import AirframeConfig
 from .autopilot import CoreConfig
 from .natnet import NatNetConfig
 from .runner import Plant, PlantConfig
@@ -71,6 +72,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--mocap-clock-jump", type=float, nargs=2, action="append", default=[],
       metavar=("AT", "STEP"), help="from plant time AT the mocap server's timestamps read STEP "
       "seconds off and frame numbers restart; repeatable")
+    a("--mocap-outage-below", type=float, nargs=2, metavar=("HEIGHT", "S"),
+      help="no mocap frames for S seconds (inf: never back) from the first time the vehicle "
+      "descends through HEIGHT m above the ground plane")
+    a("--platform", type=float, nargs=5, action="append", default=[],
+      metavar=("N0", "N1", "E0", "E1", "HEIGHT"), help="a raised flat floor (a pad, a table) "
+      "over north N0..N1, east E0..E1 (m), its top HEIGHT m above the ground plane; repeatable")
     a("--prearm-delay", type=float, default=0.0, metavar="S",
       help="the pre-arm checks fail for the first S seconds of plant time (an EKF initialising)")
     a("--no-land-detector", action="store_true",
@@ -103,8 +110,10 @@ def config_from_args(args: argparse.Namespace) -> PlantConfig:
             burst_frames=int(args.mocap_dropout[2]), lost_tracking_probability=args.mocap_lost[0],
             lost_tracking_duration=args.mocap_lost[1], seed=args.seed,
             outages=tuple(map(tuple, args.mocap_outage)),
-            clock_jumps=tuple(map(tuple, args.mocap_clock_jump)))
-    return PlantConfig(autopilot=args.autopilot, vehicles=args.vehicles, mavlink=args.mavlink,
+            clock_jumps=tuple(map(tuple, args.mocap_clock_jump)),
+            outage_below=tuple(args.mocap_outage_below) if args.mocap_outage_below else None)
+    return PlantConfig(airframe=AirframeConfig(platforms=tuple(map(tuple, args.platform))),
+                       autopilot=args.autopilot, vehicles=args.vehicles, mavlink=args.mavlink,
                        natnet=natnet, physics_rate_hz=args.physics_rate, speedup=args.speedup,
                        truth_path=args.truth, truth_rate_hz=args.truth_rate,
                        signing_key=args.signing_key, core=CoreConfig(seed=args.seed, prearm_delay=args.prearm_delay,

@@ -58,7 +58,10 @@ class NatNetConfig:
     loses tracking, and for how long (s). outages: (start, duration) pairs, s of plant
     time, without any frame (occluded cameras, a stalled Motive; duration inf: never
     back). clock_jumps: (at, step) pairs: from plant time ``at`` the server's clock reads
-    ``step`` s off and frame numbers restart (Motive restarted, or its host's clock stepped)."""
+    ``step`` s off and frame numbers restart (Motive restarted, or its host's clock stepped).
+    outage_below: (height, duration): no frame for ``duration`` s (inf: never back) from
+    the first time the first body descends through ``height`` m above the ground plane
+    (cameras that lose a landing vehicle behind a pad or in the floor's reflections)."""
 
     host: str = "127.0.0.1"
     command_port: int = 1510
@@ -80,6 +83,7 @@ class NatNetConfig:
     seed: int = 1
     outages: tuple[tuple[float, float], ...] = ()
     clock_jumps: tuple[tuple[float, float], ...] = ()
+    outage_below: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         if tuple(self.version) not in ((3, 0), (3, 1), (4, 0), (4, 1)):
@@ -90,6 +94,10 @@ class NatNetConfig:
             if not (math.isfinite(start) and duration > 0):
                 raise ValueError(f"mocap outage ({start}, {duration}): needs a start and a "
                                  "positive duration")
+        if self.outage_below is not None and not (self.outage_below[0] > 0
+                                                  and self.outage_below[1] > 0):
+            raise ValueError(f"mocap outage below {self.outage_below}: needs a height > 0 m "
+                             "and a positive duration")
         for at, step in self.clock_jumps:
             if not (math.isfinite(at) and math.isfinite(step)):
                 raise ValueError(f"mocap clock jump ({at}, {step}): both must be finite")
@@ -219,6 +227,9 @@ class MocapSampler:
         self._stamp_offset = 0.0
         self._jumps = sorted(cfg.clock_jumps)  # not yet applied
         self._dq = np.empty((0, 4))  # pre-drawn attitude-noise quaternions (drawn in batches)
+        self._outages = list(cfg.outages)  # (start, duration), plant time
+        self._below = cfg.outage_below  # (height, duration) until it has fired
+        self._height = -math.inf  # the first body's last height (m), for outage_below
 
     def _attitude_noise(self, n: int) -> np.ndarray:
         """n small random rotations, [w, x, y, z]; drawn 512 at a time (numpy per-call cost)."""
@@ -235,7 +246,12 @@ class MocapSampler:
             self._stamp_offset += self._jumps.pop(0)[1]
             self.frame_number = 0
         self.frame_number += 1
-        if any(start <= t < start + duration for start, duration in c.outages):
+        if self._below is not None and bodies:
+            h, self._height = self._height, -bodies[0][1].position[2]
+            if h > self._below[0] >= self._height:
+                self._outages.append((t, self._below[1]))
+                self._below = None  # once
+        if any(start <= t < start + duration for start, duration in self._outages):
             self.dropped += 1
             return None
         if self._burst_left > 0:

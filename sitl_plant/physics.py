@@ -94,9 +94,10 @@ class QuadrotorPhysics:
         self.wx = self.wy = self.wz = 0.0
         self.thrust = (0.0, 0.0, 0.0, 0.0)
         self.commands = (0.0, 0.0, 0.0, 0.0)
-        self.landed = self.pz >= -_GROUND_EPS
+        floor = c.floor_z(self.px, self.py)
+        self.landed = self.pz >= floor - _GROUND_EPS
         if self.landed:
-            self.pz = 0.0
+            self.pz = floor
         self.accel = (0.0, 0.0, 0.0)
         self._lag_dt = -1.0
         self._prev = None  # last step's derivatives (multistep history)
@@ -222,20 +223,22 @@ class QuadrotorPhysics:
             qw, qx, qy, qz, wx + h0 * bx, wy + h0 * by, wz + h0 * bz, dt)
         self.accel = (ax, ay, az)
         self.t += dt
-        if self.pz > -_GROUND_EPS:
-            self._ground_contact(f)
+        floor = cfg.floor_z(self.px, self.py) if cfg.platforms else 0.0
+        if self.pz > floor - _GROUND_EPS:
+            self._ground_contact(f, floor)
 
-    def _ground_contact(self, f: float) -> None:
-        """Inelastic contact with the ground plane z = 0: no sinking, settle when lift < weight."""
+    def _ground_contact(self, f: float, floor: float) -> None:
+        """Inelastic contact with the floor at NED z = floor: no sinking, settle when lift
+        < weight."""
         cfg = self.cfg
-        if self.pz > 0.0:
-            self.pz = 0.0
+        if self.pz > floor:
+            self.pz = floor
             if self.vz > 0.0:
                 self.vz = 0.0
         r33 = 1.0 - 2.0 * (self.qx * self.qx + self.qy * self.qy)
         if f * r33 <= cfg.mass * cfg.gravity and self.vz >= 0.0:
             # Touch-down: the gear levels the airframe (keeping heading) and friction stops it.
-            self.pz = 0.0
+            self.pz = floor
             self.vx = self.vy = self.vz = 0.0
             self.wx = self.wy = self.wz = 0.0
             psi = float(quat_to_euler((self.qw, self.qx, self.qy, self.qz))[2])

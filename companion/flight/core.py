@@ -15,7 +15,7 @@ import numpy as np
 
 from companion.config import Config
 from companion.flight.control import Gains, SE3Controller, ThrustModel, VehicleModel
-from companion.flight.estimator import Estimator, EstimatorParams
+from companion.flight.estimator import Estimator, EstimatorParams, PoseVerdict
 from companion.flight.guidance import (FieldGuidance, blend_references, hold_reference,
                                 trajectory_reference)
 from companion.flight.drag import DragEstimator
@@ -84,6 +84,8 @@ class FlightCore:
         self.hold_yaw = 0.0
         self.ground_z: float | None = None
         self.touchdown = Touchdown()
+        self._reported = 0  # supervisor transitions already handed out with a tick
+        self._seen_z: float | None = None  # NED z (m) of the last pose fused
         self.last_t: float | None = None
         self.last_setpoint: Setpoint | None = None
         self._blend: tuple | None = None  # (guidance of the previous field, start time)
@@ -97,7 +99,10 @@ class FlightCore:
 
     # -- inputs ------------------------------------------------------------------------
     def on_pose(self, pose: MocapPose) -> str:
-        return self.estimator.add_pose(pose)
+        verdict = self.estimator.add_pose(pose)
+        if verdict in (PoseVerdict.FUSED, PoseVerdict.RESET):
+            self._seen_z = pose.position[2]
+        return verdict
 
     def on_telemetry(self, tel: VehicleTelemetry) -> None:
         self.telemetry = tel
@@ -114,9 +119,10 @@ class FlightCore:
                 or self.touchdown.t is not None):
             return
         est = self.estimator.estimate(t)
-        if (self.supervisor.mode is FlightMode.LAND and self.ground_z is not None
-                and est.position[2] > self.ground_z - LAST_DECIMETRE):
-            return  # the ground, not the model, carries part of the weight here
+        if self.supervisor.mode is FlightMode.LAND and (
+                (self.ground_z is not None and est.position[2] > self.ground_z - LAST_DECIMETRE)
+                or (self.trajectory is not None and t > self.trajectory.t_end)):
+            return  # the ground (here, or any moment now), not the model, carries weight
         R = quat_to_matrix(est.q)
         a_z = float(R[2] @ np.asarray(accel_body, dtype=float)) + G0
         self.hover.update(0.01, sp.thrust, float(R[2, 2]), a_z)
@@ -149,7 +155,6 @@ class FlightCore:
         est = self.estimator.estimate(t)
         if self.ground_z is None and est.health is Health.FRESH and self.telemetry.landed:
             self.ground_z = est.position[2]
-        n_before = len(self.supervisor.transitions)
         actions = self.supervisor.step(t, est, self.telemetry, self.want_flight)
         self._phase_logic(t, est, actions)
         mode = self.supervisor.mode
@@ -163,12 +168,19 @@ class FlightCore:
             sp = self.controller.update(est, ref, self.hover.value, dt, self.drag.value).setpoint
         else:
             sp = self._idle(est)
-        if sp is not None:
-            self.estimator.set_thrust(t, sp.thrust_n if self.telemetry.armed else 0.0)
+        if not self.telemetry.armed:
+            self.estimator.set_thrust(t, 0.0)
+        elif sp is not None:
+            self.estimator.set_thrust(t, sp.thrust_n)
+        else:  # the autopilot flies (its land): its thrust is about the weight, not our last
+            self.estimator.set_thrust(t, self.mass * G0)
         self.last_setpoint = sp
         log = TickLog(t, mode, self.field_version, est, ref, sp,
                       {"hover_thrust": self.hover.value, "drag": self.drag.value})
-        return TickOutput(sp, actions, log, self.supervisor.transitions[n_before:])
+        # Every transition since the last tick's: a command between ticks changes the
+        # mode too, and its transition is reported with the next tick.
+        done, self._reported = self._reported, len(self.supervisor.transitions)
+        return TickOutput(sp, actions, log, self.supervisor.transitions[done:])
 
     # -- phases ------------------------------------------------------------------------
     def _phase_logic(self, t: float, est: Estimate, actions: list) -> None:
@@ -210,9 +222,8 @@ class FlightCore:
             self.hold_point = sup.clamp_to_fence(est.position)
             self.hold_yaw = heading
         elif mode is FlightMode.LAND and not sup.autopilot_landing:
-            ground = self.ground_z if self.ground_z is not None else 0.0
             p0 = np.array(est.position)
-            p1 = np.array([p0[0], p0[1], ground - 0.1])
+            p1 = np.array([p0[0], p0[1], self._floor() - LAST_DECIMETRE])
             self.trajectory = rest_to_rest(t, p0, p1, heading, heading, self.limits,
                                            self.cfg.flight.land_speed)
             self.hold_yaw = heading
@@ -241,19 +252,13 @@ class FlightCore:
 
     def _reference(self, t: float, est: Estimate, dt: float) -> Reference | None:
         mode = self.supervisor.mode
+        if self.supervisor.autopilot_landing:
+            return None  # the autopilot flies its own: no reference of ours to log
         m, J = self.mass, self.inertia
         if mode in (FlightMode.TAKEOFF, FlightMode.ENTRY) and self.trajectory is not None:
             return trajectory_reference(self.trajectory, t, m, J, G0)
         if mode is FlightMode.LAND and self.trajectory is not None:
-            if t <= self.trajectory.t_end:
-                return trajectory_reference(self.trajectory, t, m, J, G0)
-            # Past the trajectory: descend slowly to the take-off ground height, no lower
-            # (a floor higher than that stops the vehicle first; touchdown sees it).
-            p = list(self.trajectory.sample(self.trajectory.t_end).derivs[0])
-            floor = self._floor()
-            p[2] = min(p[2] + TOUCHDOWN_SPEED * (t - self.trajectory.t_end), floor)
-            return dataclasses.replace(hold_reference(p, self.hold_yaw, m, J, G0),
-                                       velocity=(0.0, 0.0, TOUCHDOWN_SPEED if p[2] < floor else 0.0))
+            return self._land_reference(t, est)
         if mode is FlightMode.FOLLOW and self.guidance is not None:
             ref = self._follow_reference(t, est, dt)
             if ref is None:
@@ -268,6 +273,31 @@ class FlightCore:
             return hold_reference(est.position, self.hold_yaw, m, J, G0)
         return None
 
+    def _land_reference(self, t: float, est: Estimate) -> Reference:
+        """The landing: the planned descent to a decimetre above the take-off ground, then
+        a descent at TOUCHDOWN_SPEED until touchdown, wherever the floor is (the service
+        is not told the floor it lands on: it may be higher or lower than the take-off
+        point). The reference's height never goes below where the mocap last saw the
+        vehicle: the descent is the velocity feed-forward, so a floor stops the vehicle
+        with the reference on it, never under it (a reference under the floor would
+        drive the integral and the thrust into the ground), and a coasting estimate's
+        fall through a floor it cannot see is never followed. Coasting, it holds there
+        (lost, the autopilot lands)."""
+        m, J, tr = self.mass, self.inertia, self.trajectory
+        seen = self._seen_z if self._seen_z is not None else est.position[2]
+        if est.health is not Health.FRESH:
+            p = tr.sample(min(t, tr.t_end)).derivs[0]
+            return hold_reference((p[0], p[1], min(p[2], seen)), self.hold_yaw, m, J, G0)
+        if t <= tr.t_end:
+            ref = trajectory_reference(tr, t, m, J, G0)
+            z = min(ref.position[2], est.position[2], seen)  # NED: the highest of them
+        else:
+            ref = dataclasses.replace(hold_reference(tr.sample(tr.t_end).derivs[0],
+                                                     self.hold_yaw, m, J, G0),
+                                      velocity=(0.0, 0.0, TOUCHDOWN_SPEED))
+            z = min(est.position[2], seen)  # the descent is the velocity reference alone
+        return dataclasses.replace(ref, position=(ref.position[0], ref.position[1], z))
+
     def _follow_reference(self, t: float, est: Estimate, dt: float) -> Reference | None:
         ref = self.guidance.reference(est, dt)
         if self._blend is None:
@@ -280,9 +310,10 @@ class FlightCore:
         return blend_references(ref_old, ref, t - t0, T, self.mass, self.inertia, G0)
 
     def _floor(self) -> float:
-        """The ground height (NED z, m): where the estimate stood on the ground before the
-        take-off, else the mocap's ground plane (z = 0; Motive's calibration puts it on
-        the floor), for a service that took over a vehicle already flying."""
+        """The expected ground height (NED z, m): where the estimate last stood on the
+        ground (before the take-off, or at the last touchdown), else the mocap's ground
+        plane (z = 0; Motive's calibration puts it on the floor), for a service that took
+        over a vehicle already flying."""
         return self.ground_z if self.ground_z is not None else 0.0
 
     def _land_end(self, t: float, est: Estimate, actions: list) -> None:
@@ -290,13 +321,13 @@ class FlightCore:
         once it reports ON_GROUND; forced (the autopilot's override) only when the mocap
         shows the vehicle sitting still on the ground for flight.force_disarm_after s."""
         sup, tel = self.supervisor, self.telemetry
-        past = t >= self.trajectory.t_end
+        past = t >= self.trajectory.t_end  # descending at TOUCHDOWN_SPEED until a floor
         sp = self.last_setpoint
-        thrust = sp.thrust if sp is not None else 0.0
-        at_floor = past and thrust <= self.cfg.vehicle.min_thrust + 1e-9
-        if not self.touchdown.update(t, est.position[2], est.position, thrust, at_floor,
-                                     self._floor() if past else None, tel.landed and past):
+        if not self.touchdown.update(t, est.position, sp.thrust if sp is not None else 0.0,
+                                     past and est.health is Health.FRESH, tel.landed and past):
             return
+        if self.touchdown.t == t:
+            self.ground_z = self.touchdown.position[2]  # the floor it stands on now
         self.estimator.set_on_ground(True)
         if not tel.armed:
             sup.go(t, FlightMode.DISARMED, "landed and disarmed")

@@ -4,12 +4,12 @@ The autopilot's land detector decides only from its own signals and only once th
 demand is at its floor (ArduCopter: the throttle demand at 0 for 1 s; PX4: below
 MPC_MANTHR_MIN + 0.01 through three stages), so the service must decide touchdown itself
 and then bring the thrust to 0; the autopilot then reports ON_GROUND and accepts the
-disarm. Touchdown is any of, held for ``hold`` s (a bounce is not a touchdown):
+disarm. Touchdown is either of, held for ``hold`` s (a bounce is not a touchdown):
 
 * the autopilot reports ON_GROUND;
-* the estimate is at the take-off ground height (within ``dz``) and still;
-* the estimate is still while the thrust is at its floor (a floor higher than the
-  take-off point: the vehicle stopped descending although it is commanded down).
+* the vehicle is commanded down (the landing's final descent) but its fresh estimate
+  stays still: a floor holds it, at whatever height (the floor may be higher or lower
+  than the take-off point; the service is not told).
 
 "Still" is judged on the position (which the mocap corrects every frame), not the
 estimated velocity: before touchdown is known the estimator's thrust model still
@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 @dataclass
 class Touchdown:
-    dz: float = 0.03  # m: "at the ground height"
     still: float = 0.05  # m/s: mean vertical speed over the window that counts as not moving
     hold: float = 0.3  # s the conditions must hold
     spool_s: float = 0.5  # s: thrust ramps from its touchdown value to 0
@@ -37,15 +36,17 @@ class Touchdown:
     def reset(self) -> None:
         self.t, self.position, self._since = None, None, None
 
-    def update(self, t: float, z: float, position, thrust: float, at_floor: bool,
-               ground_z: float | None, autopilot_landed: bool) -> bool:
-        """One control tick of a landing; returns whether touchdown has happened."""
+    def update(self, t: float, position, thrust: float, descending: bool,
+               autopilot_landed: bool) -> bool:
+        """One control tick of a landing; returns whether touchdown has happened.
+        position: the estimate (NED, m); thrust: the normalized thrust now (what the
+        spool-down starts from); descending: commanded down with a fresh estimate."""
         if self.t is not None:
             return True
-        low = at_floor or (ground_z is not None and z >= ground_z - self.dz)
-        if not (autopilot_landed or low):
+        if not (autopilot_landed or descending):
             self._since = None
             return False
+        z = position[2]
         if self._since is None or (not autopilot_landed and abs(z - self._z0) > self.still * self.hold):
             self._since, self._z0 = t, z  # (re)start the window: it moved
         if t - self._since >= self.hold:

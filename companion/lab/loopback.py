@@ -25,6 +25,14 @@ from companion.lab.demo import _spawn, _stop, free_port
 __all__ = ["Fleet", "fleet", "consecutive_ports", "Solo", "solo"]
 
 
+def _merged(base: dict, over: dict | None) -> dict:
+    """Config sections ({section: {key: value}}) with ``over``'s keys laid over ``base``'s."""
+    out = dict(base)
+    for section, values in (over or {}).items():
+        out[section] = {**out.get(section, {}), **values}
+    return out
+
+
 def consecutive_ports(n: int) -> int:
     """A base port with n consecutive free UDP ports on 127.0.0.1 (the plant uses base + i)."""
     for _ in range(100):
@@ -65,10 +73,12 @@ class Fleet:
 
 @contextlib.contextmanager
 def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dict | None = None,
-          region=((-1.5, -1.5, -1.0), (2.5, 3.5, -0.2)), physics_hz: float = 500.0):
-    """Start the router, the plant (len(specs) vehicles) and one companion per spec
-    (its first field); yields a :class:`Fleet`; stops the companions with SIGTERM (they
-    land), then the plant and the router. One plant process steps every vehicle: at
+          region=((-1.5, -1.5, -1.0), (2.5, 3.5, -0.2)), physics_hz: float = 500.0,
+          plant_args: tuple = (), config: dict | None = None):
+    """Start the router, the plant (len(specs) vehicles; ``plant_args`` added to its
+    command line) and one companion per spec (its first field; ``config``, sections as
+    in the TOML, merged over each one's); yields a :class:`Fleet`; stops the companions
+    with SIGTERM (they land), then the plant and the router. One plant process steps every vehicle: at
     1000 Hz three of them take most of a core and, on a busy 2-core machine, fall behind
     real time (measured: 160 ms without a mocap frame, a coasting failsafe); 500 Hz is
     still twice the emulated autopilots' 250 Hz inner loop."""
@@ -90,12 +100,13 @@ def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dic
         spawn("plant", [sys.executable, "-m", "sitl_plant", "--vehicles", str(n),
                         "--physics-rate", str(physics_hz),
                         "--mavlink", f"udp://127.0.0.1:{mav}?local={local}",
-                        "--natnet", f"127.0.0.1:{natnet}:{data}", "--truth", str(f.truth)])
+                        "--natnet", f"127.0.0.1:{natnet}:{data}", "--truth", str(f.truth),
+                        *plant_args])
         time.sleep(1.0)  # the router listening before the vehicles connect
         for i, spec in enumerate(specs):
             vid = f"uav{i + 1}"
             (folder / f"{vid}.json").write_text(json.dumps(spec))
-            cfg = config_from_dict({
+            sections = {
                 "vehicle": {"id": vid},
                 "control": {"rate_hz": rate_hz},
                 # Three services, a plant stepping three vehicles and a router on a 2-core
@@ -108,7 +119,8 @@ def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dic
                 "zenoh": {"mode": "client", "connect": f.router, **(zenoh or {})},
                 "field": {"spec": str(folder / f"{vid}.json"), "region_min": list(region[0]),
                           "region_max": list(region[1])},
-                "log": {"dir": str(folder / "flights")}})
+                "log": {"dir": str(folder / "flights")}}
+            cfg = config_from_dict(_merged(sections, config))
             (folder / f"{vid}.toml").write_text(describe(cfg))
             spawn(vid, [sys.executable, "-m", "companion", "companion", "--config",
                         str(folder / f"{vid}.toml")])
@@ -153,9 +165,7 @@ def solo(folder: Path, config: dict | None = None, plant_args: tuple = (), *,
     base = {"link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},
             "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
             "zenoh": {"enabled": False}, "log": {"dir": str(folder / "flights")}}
-    for section, values in (config or {}).items():
-        base[section] = {**base.get(section, {}), **values}
-    (folder / "uav1.toml").write_text(describe(config_from_dict(base)))
+    (folder / "uav1.toml").write_text(describe(config_from_dict(_merged(base, config))))
     plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
                     f"udp://127.0.0.1:{mavlink_port or p['mavlink']}?local={p['local']}",
                     "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}",
