@@ -22,8 +22,12 @@ class ConfigError(ValueError):
 
 
 def opt(default: Any, unit: str = "", doc: str = "", *, ge: float | None = None,
-        gt: float | None = None, le: float | None = None, choices: tuple | None = None):
-    meta = {"unit": unit, "doc": doc, "ge": ge, "gt": gt, "le": le, "choices": choices}
+        gt: float | None = None, le: float | None = None, choices: tuple | None = None,
+        booleans: tuple[str, str] | None = None):
+    """booleans: the (true, false) choices that a boolean stands for, where an option
+    that was a switch became a choice (older files keep working)."""
+    meta = {"unit": unit, "doc": doc, "ge": ge, "gt": gt, "le": le, "choices": choices,
+            "booleans": booleans}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda d=default: type(d)(d), metadata=meta)
     return field(default=default, metadata=meta)
@@ -58,7 +62,8 @@ class ControlConfig:
     kv: tuple = opt((4.0, 4.0, 5.0), "1/s", "velocity gain")
     ki: tuple = opt((0.0, 0.0, 0.0), "1/s^3", "position integral gain (0: off)")
     kr: tuple = opt((8.0, 8.0, 4.0), "1/s", "attitude gain of the rate form (rad/s per rad)")
-    feedforward: bool = opt(True, "", "flatness feed-forward (acceleration, attitude, body rates)")
+    feedforward: str = opt("full", "", "flatness feed-forward: full (reference acceleration led by the lag with jerk and snap, body rates), acceleration (the reference acceleration only), none (PD only)",
+                           choices=("full", "acceleration", "none"), booleans=("full", "none"))
     lead: float = opt(-1.0, "s", "feed-forward lead for the autopilot's lag in turning to our attitude (jerk and snap terms); < 0: by autopilot and setpoint form (PX4 attitude 0.18 s, others 0)", ge=-1, le=0.5)
     guidance: str = opt("estimate", "", "evaluate the field at the estimate, or at a virtual reference point",
                         choices=("estimate", "virtual"))
@@ -218,6 +223,8 @@ def _check(value: Any, default: Any, meta: dict, key: str) -> Any:
             raise ConfigError(f"{key}: must be an integer, got {_show(value)}")
         return type(default)(value)
     if isinstance(default, str):
+        if isinstance(value, bool) and meta["booleans"]:
+            value = meta["booleans"][0 if value else 1]
         if not isinstance(value, str):
             raise ConfigError(f"{key}: must be a string, got {_show(value)}")
         if meta["choices"] and value not in meta["choices"]:

@@ -33,7 +33,7 @@ def after_follow(r, settle: float):
 def flights():
     """The limit cycle flown with and without the flatness feed-forward (one run each)."""
     out = {}
-    for name, over in (("flatness", {}), ("pd_only", {"control": {"feedforward": False}})):
+    for name, over in (("flatness", {}), ("pd_only", {"control": {"feedforward": "none"}})):
         sim = LockstepSim(config_from_dict(over), LC, start=(0.5, 0.0, 0.0), seed=1)
         out[name] = sim.run(32.0)
     return out

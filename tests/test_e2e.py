@@ -3,9 +3,10 @@ separate processes (MAVLink UDP, NatNet UDP, zenoh TCP), driven by `flatfield de
 
 Bounds, from the lockstep figures (tests/test_companion_lockstep.py: PX4 1.5 mm radial,
 1.5 mm altitude; ArduPilot 10 mm radial): real time adds scheduling jitter of a loaded
-2-core machine (ticks up to ~60 ms late measured) and a short converged window, so the
-radial bound is 2 cm and the altitude bound 1.5 cm -- still 20x below the PD-only error
-(~39 cm)."""
+2-core machine (ticks up to ~60 ms late measured) and a short window (FOLLOW + 3 s to
+the spiral's push: about 7 s of this 16 s demo), so the radial RMS bound is 2 cm and the
+altitude RMS bound 1.5 cm -- still 20x below the PD-only error (~39 cm) -- and the
+largest errors in the window 5 cm and 4 cm."""
 from __future__ import annotations
 
 import json
@@ -27,14 +28,17 @@ def test_demo_flight_over_loopback(tmp_path, autopilot):
     assert s["error"] is None, s["error"]
     assert s["exit_codes"] == {"companion": 0, "plant": 0}
     written = json.loads((tmp_path / "summary.json").read_text())
-    for k in ("radial_rms_m", "altitude_rms_m", "converged_s", "max_tilt_deg",
-              "setpoint_rate_hz", "failsafes", "field_updates", "autopilot", "duration_s"):
+    for k in ("radial_rms_m", "radial_max_m", "altitude_rms_m", "altitude_max_m",
+              "converged_s", "max_tilt_deg", "setpoint_rate_hz", "failsafes", "field_updates",
+              "autopilot", "duration_s"):
         assert written[k] == s[k], k
     assert s["autopilot"] == autopilot and s["duration_s"] < 120
-    print(f"{autopilot}: radial RMS {s['radial_rms_m'] * 1e3:.1f} mm, altitude RMS "
-          f"{s['altitude_rms_m'] * 1e3:.1f} mm, converged {s['converged_s']:.1f} s, "
+    print(f"{autopilot}: radial RMS {s['radial_rms_m'] * 1e3:.1f} mm, max "
+          f"{s['radial_max_m'] * 1e3:.1f} mm, altitude RMS {s['altitude_rms_m'] * 1e3:.1f} mm, "
+          f"max {s['altitude_max_m'] * 1e3:.1f} mm, converged {s['converged_s']:.1f} s, "
           f"setpoints {s['setpoint_rate_hz']:.1f} Hz, max tilt {s['max_tilt_deg']:.1f} deg")
     assert s["radial_rms_m"] < 0.02 and s["altitude_rms_m"] < 0.015
+    assert s["radial_max_m"] < 0.05 and s["altitude_max_m"] < 0.04
     assert s["converged_s"] < 8.0
     assert s["failsafes"] == []  # in particular no offboard / guided loss
     # control.rate_hz = 200: held (RATE_FLOOR), and never above it (a late tick moves

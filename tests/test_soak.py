@@ -1,5 +1,7 @@
 """Short versions of the soaks (`flatfield bench soak` and `bench soak-realtime` run the
-long ones by hand): regressions in memory, control rate or log growth show in seconds."""
+long ones by hand): regressions in memory, control rate or log growth show in seconds.
+Tracking per chunk is taken from FOLLOW + 3 s on (companion.lab.windows): RMS and the
+largest error, both bounded; a missing figure (nan) fails the bound."""
 from __future__ import annotations
 
 import pytest
@@ -13,6 +15,7 @@ def test_lockstep_soak_short():
     assert not f["failsafes"], f["failsafes"]
     assert f["rss_mb_last"] - f["rss_mb_first"] < 5.0
     assert f["radial_rms_mm_max"] < 5.0
+    assert f["radial_max_mm_max"] < 20.0  # on the cycle (2 cm) through every chunk
 
 
 @pytest.mark.timeout(120)
@@ -26,3 +29,4 @@ def test_realtime_soak_short():
     assert abs(f["log_bytes_per_tick_last"] / f["log_bytes_per_tick_first"] - 1.0) < 0.2
     assert f["rss_mb_last"] - f["rss_mb_first"] < 10.0
     assert f["radial_rms_mm_max"] < 20.0
+    assert f["radial_max_mm_max"] < 50.0

@@ -4,7 +4,8 @@ in NED, with the flatness feed-forward, producing SET_ATTITUDE_TARGET setpoints.
 Per tick, from the estimate and the reference (fields.flatness):
 
 1. commanded acceleration ``a_c = a_ref - kx e_x - kv e_v - ki int(e_x) + c v_ref,xy``
-   (a_ref only with feed-forward; the last term compensates rotor drag, companion.flight.drag);
+   (a_ref only with feed-forward, led by the actuation lag with the reference jerk and
+   snap in full; the last term compensates rotor drag, companion.flight.drag);
 2. thrust vector ``F = m (g e3 - a_c)`` (the force the rotors must give along -b3, since
    ``m a = m g e3 - f R e3``), saturated with the vertical axis first: F_z is clamped to
    the thrust range, then the horizontal part shrinks to respect the tilt limit and the
@@ -19,8 +20,15 @@ Per tick, from the estimate and the reference (fields.flatness):
    closed here:
    ``w = R^T R_d w_d - k_R e_R``, ``e_R = vee(R_d^T R - R^T R_d) / 2``.
 
-Without feed-forward the same loop tracks the field's position and velocity by PD only
-(the ablation of the paper's contribution).
+The feed-forward is one of ``FEEDFORWARD``:
+
+* ``full``: the whole flatness chain -- reference acceleration led by the lag with its
+  jerk and snap, and the body rates of step 5;
+* ``acceleration``: the reference acceleration alone (no lead, so no jerk or snap, and
+  no body-rate feed-forward): what the flatness chain's higher derivatives add is the
+  difference between this and ``full``;
+* ``none``: the same loop tracks the field's position and velocity by PD only (the
+  ablation of the paper's contribution).
 """
 from __future__ import annotations
 
@@ -34,7 +42,9 @@ from fields.flatness import G0
 from fields.rotation import euler_to_quat_parts
 
 __all__ = ["Gains", "VehicleModel", "ThrustModel", "SE3Controller", "ControlOutput",
-           "attitude_from_thrust_vector"]
+           "attitude_from_thrust_vector", "FEEDFORWARD"]
+
+FEEDFORWARD = ("full", "acceleration", "none")  # see the module's docstring
 
 
 @dataclass(frozen=True)
@@ -120,16 +130,24 @@ def attitude_from_thrust_vector(F, yaw: float) -> tuple:
 
 class SE3Controller:
     """Pure controller: ``update(estimate, reference, hover, dt) -> ControlOutput``.
-    Holds only the position integral."""
+    Holds only the position integral.
+
+    feedforward: one of FEEDFORWARD; True and False stand for ``full`` and ``none``."""
 
     def __init__(self, gains: Gains, vehicle: VehicleModel, thrust: ThrustModel,
-                 form: SetpointForm = SetpointForm.ATTITUDE, feedforward: bool = True,
+                 form: SetpointForm = SetpointForm.ATTITUDE, feedforward: bool | str = "full",
                  lead: float = 0.0) -> None:
         self.gains = gains
         self.vehicle = vehicle
         self.thrust = thrust
         self.form = form
+        if isinstance(feedforward, bool):
+            feedforward = "full" if feedforward else "none"
+        if feedforward not in FEEDFORWARD:
+            raise ValueError(f"feedforward: one of {', '.join(FEEDFORWARD)}, got {feedforward!r}")
         self.feedforward = feedforward
+        self._ff_accel = feedforward != "none"
+        self._ff_full = feedforward == "full"
         self.lead = lead  # s
         self._kx = np.array(gains.kx)
         self._kv = np.array(gains.kv)
@@ -161,11 +179,11 @@ class SE3Controller:
         ex = (P[0] - Pr[0], P[1] - Pr[1], P[2] - Pr[2])
         ev = (V[0] - Vr[0], V[1] - Vr[1], V[2] - Vr[2])
         a_c = [-kx[i] * ex[i] - kv[i] * ev[i] for i in range(3)]
-        if self.feedforward:
+        if self._ff_accel:
             # Lead by the actuation lag: the thrust vector commanded now is realised
             # about `lead` s later (attitude loop, motor lag), so command the reference
             # acceleration of then, from the jerk and snap the flatness chain provides.
-            tau = self.lead
+            tau = self.lead if self._ff_full else 0.0
             A, J, S = ref.acceleration, ref.jerk, ref.snap
             h = 0.5 * tau * tau
             for i in range(3):
@@ -190,7 +208,7 @@ class SE3Controller:
         u_sat = min(max(u, self.thrust.min_thrust), self.thrust.max_thrust)
         saturated |= u_sat != u
         w_d = (self._rate_feedforward(F, R, R_d, ref, est, drag, saturated)
-               if self.feedforward else (0.0, 0.0, 0.0))
+               if self._ff_full else (0.0, 0.0, 0.0))
         self._f_prev = f
         if self.form is SetpointForm.RATES:
             # w = R^T R_d w_d - k_R e_R, e_R = vee(R_d^T R - R^T R_d) / 2

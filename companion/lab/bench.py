@@ -11,6 +11,8 @@
   the latency from a mocap pose's arrival to the first setpoint sent after it.
   Goal: p99 period jitter <= 1 ms.
 * soak: a 30-minute lockstep flight: memory and speed trends, tracking per 30 s.
+  Tracking figures of both soaks are taken from FOLLOW + SETTLE_S on
+  (companion.lab.windows): a chunk is clipped to that, one wholly before it has none.
 * soak-realtime: a 10-minute flight of the service process on the plant process over
   UDP: the service's memory, its control rate and its logs' growth per 30 s (trends).
 * fleet: N vehicles as real processes on loopback with a zenoh router
@@ -153,8 +155,32 @@ def measure(quick: bool = False, what: str = "tick") -> dict:
 def _tracking_lines(f: dict, per: str) -> list[str]:
     """The soaks' last lines: radial error per chunk, failsafes."""
     return [f"  radial RMS per {per}: first {f['radial_rms_mm_first']:.2f} mm, last "
-            f"{f['radial_rms_mm_last']:.2f} mm, worst {f['radial_rms_mm_max']:.2f} mm",
+            f"{f['radial_rms_mm_last']:.2f} mm, worst {f['radial_rms_mm_max']:.2f} mm; "
+            f"largest radial error {f['radial_max_mm_max']:.2f} mm",
             f"  failsafes: {f['failsafes'] or 'none'}"]
+
+
+def _chunk_tracking(t, position, t_follow: float, t0: float, t1: float) -> dict:
+    """Radial and altitude figures (companion.lab.windows) of the truth samples in one
+    chunk [t0, t1], clipped to start no earlier than FOLLOW + SETTLE_S (nan: no FOLLOW)."""
+    from companion.lab.windows import SETTLE_S, figures_over
+    from fields.paper import CENTRE, radial_error
+
+    start = float(np.maximum(t_follow + SETTLE_S, t0))  # nan stays nan
+    return figures_over(t, radial_error(position), position[:, 2] - CENTRE[2], start, t1)
+
+
+def _tracking_summary(chunks: list[dict]) -> dict:
+    """First, last and worst radial RMS (mm) and the largest radial error (mm) over the
+    chunks; no chunk: nan (a check on them fails)."""
+    rms = [c["radial_rms_m"] * 1e3 for c in chunks]
+    top = [c["radial_max_m"] * 1e3 for c in chunks]
+    nan = float("nan")
+    return {"radial_rms_mm": rms, "radial_max_mm": top,
+            "radial_rms_mm_first": rms[0] if rms else nan,
+            "radial_rms_mm_last": rms[-1] if rms else nan,
+            "radial_rms_mm_max": float(np.max(rms)) if rms else nan,  # nan if any is nan
+            "radial_max_mm_max": float(np.max(top)) if top else nan}
 
 
 def format_table(f: dict) -> str:
@@ -284,49 +310,50 @@ def _rss_mb(pid: int | str = "self") -> float:
 def measure_soak(minutes: float) -> dict:
     """A long lockstep flight of the limit cycle in 30 s chunks: resident memory and wall
     time per chunk (their slopes: a leak or a slow-down shows as a trend), and the
-    tracking error per chunk (from the plant's truth)."""
+    tracking error per chunk (from the plant's truth, from FOLLOW + SETTLE_S on)."""
     import fields
     from companion.config import Config
+    from companion.flight.values import FlightMode
     from companion.lab.lockstep import LockstepSim
-    from fields.paper import limit_cycle, radial_error
+    from fields.paper import limit_cycle
 
     sim = LockstepSim(Config(), fields.from_spec(limit_cycle(1.4)), start=(0.5, 0.0, 0.0))
-    sim.run(15.0)  # on the cycle
+    r = sim.run(15.0)  # take off, entry, on the cycle
+    t_follow = next((t for t, m in zip(r.t, r.modes) if m is FlightMode.FOLLOW), float("nan"))
     chunks = max(2, int(minutes * 2))
-    rss, wall, err = [], [], []
+    rss, wall, track = [], [], []
     for _ in range(chunks):
         a = time.perf_counter()
         r = sim.run(30.0, truth_hz=20.0)
         wall.append(time.perf_counter() - a)
         rss.append(_rss_mb())
-        rad = radial_error(r.position)
-        err.append(float(np.sqrt(np.mean(rad ** 2))))
+        track.append(_chunk_tracking(r.t, r.position, t_follow, r.t[0], r.t[-1]))
     m = np.arange(chunks) * 0.5  # minutes of flight
     return {"what": "soak", "minutes": chunks * 0.5, "rss_mb_first": rss[0], "rss_mb_last": rss[-1],
             "rss_slope_mb_per_min": float(np.polyfit(m, rss, 1)[0]),
             "wall_s_per_30s_first": wall[0], "wall_s_per_30s_last": wall[-1],
             "wall_slope_s_per_min": float(np.polyfit(m, wall, 1)[0]),
-            "radial_rms_mm_first": err[0] * 1e3, "radial_rms_mm_last": err[-1] * 1e3,
-            "radial_rms_mm_max": max(err) * 1e3,
+            **_tracking_summary(track),
             "failsafes": [t.reason for t in sim.core.supervisor.transitions if t.failsafe]}
 
 
 def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float = 200.0,
                           settle: float = 15.0) -> dict:
     """The service as a real process flying the plant process (companion.lab.loopback.solo)
-    for ``minutes`` of the limit cycle after take-off and entry (``settle`` s after the
-    processes start), in chunks of chunk_s: the
+    for ``minutes`` of the limit cycle after take-off and entry (the chunks start
+    ``settle`` s after the processes do), in chunks of chunk_s: the
     service's resident memory and its logs' size at each chunk's end, then from the
     flight log the ticks per chunk (the control rate: a drift shows as a slope) and from
-    the plant's truth the radial error per chunk. Bytes per tick stay flat if the logs
-    hold what they should and nothing else grows."""
+    the plant's truth the radial error per chunk, from FOLLOW + SETTLE_S on (as the flight
+    log times FOLLOW; ``settle`` does not choose the tracking window). Bytes per tick stay
+    flat if the logs hold what they should and nothing else grows."""
     import tempfile
     from pathlib import Path
 
     from companion.lab.demo import _clock_offset, read_truth
     from companion.adapters.flightlog import read_flight
     from companion.lab.loopback import solo
-    from fields.paper import radial_error
+    from companion.lab.windows import SETTLE_S
 
     chunks = max(2, int(round(minutes * 60.0 / chunk_s)))
     with tempfile.TemporaryDirectory() as tmp:
@@ -346,14 +373,15 @@ def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float 
         rec = read_flight(next(v.flights.glob("uav1-*")))
         truth = read_truth(v.truth)
     t_plant0 = _clock_offset(truth, rec, 0.0)
-    hz, per_tick, err = [], [], []
+    following = rec.t[rec.mode == "follow"]
+    t_follow = float(following[0]) if len(following) else float("nan")  # monotonic s
+    hz, per_tick, track = [], [], []
     for (ta, _, sa), (tb, _, sb) in zip(marks, marks[1:]):
         n = int(np.count_nonzero((rec.t >= ta) & (rec.t < tb)))
         hz.append(n / (tb - ta))
         per_tick.append((sb - sa) / max(n, 1))
-        w = (truth.t + t_plant0 >= ta) & (truth.t + t_plant0 < tb)
-        rad = radial_error(truth.position[w])
-        err.append(float(np.sqrt(np.mean(rad ** 2))) if w.any() else float("nan"))
+        if tb > t_follow + SETTLE_S:  # a chunk wholly before the window has no figures
+            track.append(_chunk_tracking(truth.t + t_plant0, truth.position, t_follow, ta, tb))
     m = np.array([t for t, _, _ in marks]) - marks[0][0]
     m /= 60.0
     rss = [r for _, r, _ in marks]
@@ -362,13 +390,12 @@ def measure_soak_realtime(minutes: float, chunk_s: float = 30.0, rate_hz: float 
             "rss_slope_mb_per_min": float(np.polyfit(m, rss, 1)[0]),
             "rss_slope_second_half_mb_per_min": float(np.polyfit(m[len(m) // 2:],
                                                                  rss[len(m) // 2:], 1)[0]),
-            "rss_mb": rss, "tick_hz": hz, "radial_rms_mm": [e * 1e3 for e in err],
+            "rss_mb": rss, "tick_hz": hz,
             "tick_hz_first": hz[0], "tick_hz_last": hz[-1], "tick_hz_min": min(hz),
             "tick_hz_slope_per_min": float(np.polyfit(m[1:], hz, 1)[0]),
             "log_mb": marks[-1][2] / 1e6,
             "log_kb_per_min": (marks[-1][2] - marks[0][2]) / 1e3 / m[-1],
             "log_bytes_per_tick_first": per_tick[0], "log_bytes_per_tick_last": per_tick[-1],
-            "radial_rms_mm_first": err[0] * 1e3, "radial_rms_mm_last": err[-1] * 1e3,
-            "radial_rms_mm_max": float(np.nanmax(err)) * 1e3,
+            **_tracking_summary(track),
             "failsafes": [e.text for e in rec.events
                           if e.kind == "transition" and e.fields.get("failsafe")]}

@@ -8,7 +8,9 @@ zenoh session. It waits for the vehicle to take off and enter the paper's limit 
 then the log spiral mid-flight, commands the landing, stops both processes, and writes
 into the output folder: a 3-D trajectory plot with the vehicle drawn at intervals
 (Fig. 4 style), error and command plots, the flight log, the plant's ground truth and
-``summary.json`` -- every error figure from the truth, never from the estimate.
+``summary.json`` -- every error figure from the truth, never from the estimate. The
+limit cycle's tracking figures are taken over FOLLOW + SETTLE_S to the push of the
+spiral (companion.lab.windows); ``converged_s`` is reported beside them.
 """
 from __future__ import annotations
 
@@ -29,11 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import ZenohConfig, config_from_dict, describe
+from companion.lab.windows import SETTLE_S, tracking_figures
 from fields import paper
 
 __all__ = ["DemoOptions", "run_demo", "Truth", "read_truth", "free_port"]
 
-CONVERGED = 0.02  # m: on the cycle (radial and altitude error)
 START_TIMEOUT = 60.0  # s: to take off and reach the field
 LAND_TIMEOUT = 30.0  # s
 
@@ -88,8 +90,8 @@ class Timeline:
     marks: list = field(default_factory=list)  # (t, text)
     updates: dict = field(default_factory=lambda: {"accepted": 0, "rejected": 0})
 
-    def mark(self, text: str) -> float:
-        t = time.monotonic()
+    def mark(self, text: str, at: float | None = None) -> float:
+        t = time.monotonic() if at is None else at
         self.marks.append((t, text))
         return t
 
@@ -170,13 +172,14 @@ async def _fly(opts: DemoOptions, ports: dict, procs: dict, tl: Timeline, log) -
         return False
 
     async def push(spec: dict, what: str) -> bool:
+        sent = time.monotonic()  # the field may change from here: its mark is the sending
         try:
             d = await asyncio.to_thread(gs.push_field, "uav1", spec, None, None, 15.0)
         except Unreachable as exc:
             log(f"field push ({what}): {exc}")
             return False
         tl.updates["accepted" if d.accepted else "rejected"] += 1
-        tl.mark(f"{what}: {'accepted v%d' % d.version if d.accepted else 'rejected'}")
+        tl.mark(f"{what}: {'accepted v%d' % d.version if d.accepted else 'rejected'}", sent)
         log(f"field push ({what}): " + (f"accepted as v{d.version}" if d.accepted
                                        else f"rejected: {d.reason}"))
         return d.accepted
@@ -248,8 +251,9 @@ def run_demo(opts: DemoOptions, log=print) -> dict:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     figures(opts, out, truth_path, tl, plant_t0)
     log("")
-    for k in ("radial_rms_m", "altitude_rms_m", "converged_s", "max_tilt_deg",
-              "setpoint_rate_hz", "failsafes", "field_updates", "autopilot", "duration_s"):
+    for k in ("radial_rms_m", "radial_max_m", "altitude_rms_m", "altitude_max_m",
+              "converged_s", "max_tilt_deg", "setpoint_rate_hz", "failsafes", "field_updates",
+              "autopilot", "duration_s"):
         v = summary.get(k)
         log(f"  {k:17s} {v:.4f}" if isinstance(v, float) else f"  {k:17s} {v}")
     log(f"wrote {out}/summary.json, trajectory_3d.png, errors.png, truth.csv, flights/")
@@ -301,25 +305,17 @@ def summarise(opts: DemoOptions, out: Path, truth_path: Path, tl: Timeline, plan
     marks = {text: t - plant_t0 for t, text in tl.marks}
     t_follow = marks.get("following the limit cycle")
     t_push = next((t for text, t in marks.items() if text.startswith("log spiral")), None)
-    s.update({"radial_rms_m": math.nan, "altitude_rms_m": math.nan, "converged_s": math.nan,
-              "max_tilt_deg": math.nan})
+    s.update(tracking_figures([], [], [], math.nan, math.nan))
+    s["max_tilt_deg"] = math.nan
     if truth is not None and len(truth.t):
         b3z = 1 - 2 * (truth.q[:, 1] ** 2 + truth.q[:, 2] ** 2)
         s["max_tilt_deg"] = float(np.degrees(np.arccos(np.clip(b3z, -1, 1))).max())
         if t_follow is not None:
-            end = t_push if t_push is not None else truth.t[-1]
-            c = paper.CENTRE
-            w = (truth.t >= t_follow) & (truth.t < end)
-            rad = paper.radial_error(truth.position)
-            alt = truth.position[:, 2] - c[2]
-            ok = (np.abs(rad) < CONVERGED) & (np.abs(alt) < CONVERGED)
-            bad = np.nonzero(w & ~ok)[0]
-            i0 = bad[-1] + 1 if len(bad) else int(np.argmax(w))
-            settled = w & (np.arange(len(w)) >= i0)
-            if settled.sum() > 50:
-                s["converged_s"] = float(truth.t[i0] - t_follow)
-                s["radial_rms_m"] = float(np.sqrt(np.mean(rad[settled] ** 2)))
-                s["altitude_rms_m"] = float(np.sqrt(np.mean(alt[settled] ** 2)))
+            # The limit cycle's figures, from FOLLOW + SETTLE_S to the spiral's push.
+            end = t_push if t_push is not None else float(truth.t[-1])
+            s.update(tracking_figures(truth.t, paper.radial_error(truth.position),
+                                      truth.position[:, 2] - paper.CENTRE[2], t_follow, end))
+            s["tracking_window_s"] = [round(t_follow + SETTLE_S, 2), round(end, 2)]
     return s
 
 

@@ -3,16 +3,20 @@
 Each scenario is a whole flight (take-off, entry spline, field following) of the
 companion's core against the bundled plant's core, seeded and deterministic, and every
 figure is measured on the plant's ground truth. Rows of the result table carry the
-expected outcome (from the paper, or the goal this project sets where the paper gives
-no number) and PASS/FAIL:
+outcome the paper shows (its simulations are figures only: no error figure, time or
+threshold), this project's own numeric goals, and PASS/FAIL:
 
 * Fig. 3: the limit-cycle field's velocity, acceleration, jerk and snap;
-* limit cycle (Fig. 4), from [0.5, 0.5, -0.5]: time to converge and RMS radial error;
+* limit cycle (Fig. 4), from [0.5, 0.5, -0.5]: radial and altitude RMS and max error
+  over FOLLOW + SETTLE_S to the end of the flight (companion.lab.windows), and the time
+  to converge;
 * logarithmic spiral (Figs. 5-6), b = 0.2, from [0.9, 0, -0.5]: the flown path against
   the analytic spiral r = a e^(-b theta) through the hand-over point;
 * obstacle avoidance (Figs. 7-8): obstacle at [0.6, 1.2, -0.5] passed on the left, at
   [1.0, 1.2, -0.5] on the right, clearance >= r_ob, arrival at the destination;
-* ablation: each scenario without the flatness feed-forward, with the error ratio;
+* ablation: each scenario without the flatness feed-forward, with the error ratio; the
+  limit cycle also with the acceleration feed-forward only (what the higher derivatives
+  -- jerk, snap, body rates -- add);
 * speed sweep: the limit cycle up to and beyond the certified maximum speed.
 """
 from __future__ import annotations
@@ -31,11 +35,11 @@ import fields
 from companion.config import config_from_dict
 from companion.flight.core import limits_of
 from companion.flight.values import FlightMode
+from companion.lab.windows import ON_CYCLE_M, SETTLE_S, tracking_figures
 from fields import paper
 
 __all__ = ["Flight", "Row", "fly", "run", "integral_curve"]
 
-CONVERGED = 0.02  # m: radial and altitude error that counts as on the cycle
 SPIRAL_END = 0.15  # m: the spiral comparison stops this close to the centre
 
 
@@ -47,7 +51,7 @@ class Flight:
     spec: dict
     start: tuple  # NED m, on the ground under the hover point
     duration: float  # s
-    feedforward: bool = True
+    feedforward: str = "full"  # control.feedforward: full, acceleration or none
     seed: int = 0
 
 
@@ -69,14 +73,15 @@ class Flown:
 @dataclass(frozen=True)
 class Row:
     name: str
-    expected: str
+    paper: str  # the outcome the paper's figures show ("" where the paper has no such run)
+    goal: str  # this project's own numeric goals
     measured: str
-    passed: bool
+    passed: bool  # both the paper's outcome and the goals hold
     figures: dict = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "expected": self.expected, "measured": self.measured,
-                "pass": self.passed, **self.figures}
+        return {"name": self.name, "paper": self.paper, "goal": self.goal,
+                "measured": self.measured, "pass": self.passed, **self.figures}
 
 
 def fly(f: Flight) -> Flown:
@@ -124,15 +129,17 @@ def path_deviation(flown: np.ndarray, path: np.ndarray) -> np.ndarray:
 def flights(seed: int, speeds) -> list[Flight]:
     lc_start = (0.5, 0.5, -0.5)
     out = []
-    for ff in (True, False):
-        tag = "" if ff else "_pd"
+    for ff in ("full", "none"):
+        tag = "" if ff == "full" else "_pd"
         out += [Flight("limit_cycle" + tag, paper.limit_cycle(1.4), lc_start, 32.0, ff, seed),
                 Flight("log_spiral" + tag, paper.log_spiral(), (0.9, 0.0, -0.5), 26.0, ff, seed),
                 Flight("obstacle_a" + tag, paper.obstacle(paper.OBSTACLES[0]),
                        paper.OBSTACLE_START, 18.0, ff, seed),
                 Flight("obstacle_b" + tag, paper.obstacle(paper.OBSTACLES[1]),
                        paper.OBSTACLE_START, 18.0, ff, seed)]
-    out += [Flight(f"sweep_{s:.2f}", paper.limit_cycle(s), lc_start, 26.0, True, seed)
+    out.append(Flight("limit_cycle_acc", paper.limit_cycle(1.4), lc_start, 32.0, "acceleration",
+                      seed))
+    out += [Flight(f"sweep_{s:.2f}", paper.limit_cycle(s), lc_start, 26.0, "full", seed)
             for s in speeds]
     return out
 
@@ -142,21 +149,13 @@ def _radial(f: Flown) -> tuple[np.ndarray, np.ndarray]:
 
 
 def limit_cycle_figures(f: Flown) -> dict:
+    """Radial and altitude RMS and max over FOLLOW + SETTLE_S to the end of the flight
+    (companion.lab.windows), converged_s from FOLLOW, and the entry spline's duration
+    (the paper's Fig. 4 counts from leaving hover)."""
     rad, alt = _radial(f)
-    if not f.follow.any():
-        return {"converged_s": math.nan, "radial_rms_m": math.nan, "altitude_rms_m": math.nan}
-    ok = (np.abs(rad) < CONVERGED) & (np.abs(alt) < CONVERGED) & f.follow
-    bad = np.nonzero(~ok & (f.t >= f.t_follow))[0]
-    i0 = bad[-1] + 1 if len(bad) else int(np.argmax(f.follow))
-    if i0 >= len(f.t) - 100:  # never settled: measure the last 10 s
-        conv = math.nan
-        w = f.follow & (f.t > f.t[-1] - 10.0)
-    else:
-        conv = float(f.t[i0] - f.t_entry)  # from leaving hover, as the paper's Fig. 4
-        w = f.follow & (f.t >= f.t[i0])
-    return {"converged_s": conv,
-            "radial_rms_m": float(np.sqrt(np.mean(rad[w] ** 2))),
-            "altitude_rms_m": float(np.sqrt(np.mean(alt[w] ** 2)))}
+    out = tracking_figures(f.t, rad, alt, f.t_follow, float(f.t[-1]) if len(f.t) else math.nan)
+    out["entry_s"] = f.t_follow - f.t_entry
+    return out
 
 
 def spiral_figures(f: Flown) -> dict:
@@ -211,71 +210,117 @@ def certified_speed(spec_at_unit_speed: dict, limits) -> float:
 
 
 # -- the table --------------------------------------------------------------------------
+LC_RMS = 0.01  # m: limit cycle, radial and altitude RMS over the window (goal)
+LC_MAX = ON_CYCLE_M  # m: ... and largest error: on the cycle through the whole window (goal)
+SWEEP_RMS, SWEEP_MAX = 0.02, 0.05  # m: "tracks" in the speed sweep (goal)
+RATIO = 2.0  # ablations: error ratio against full flatness (goal)
+
+
+def _mm(x: float) -> str:
+    return f"{x * 1e3:.1f} mm"
+
+
 def rows(flown: dict[str, Flown], s_max: float, speeds) -> list[Row]:
     out = []
-    lc, lcp = limit_cycle_figures(flown["limit_cycle"]), limit_cycle_figures(flown["limit_cycle_pd"])
+    lc = limit_cycle_figures(flown["limit_cycle"])
     out.append(Row("limit cycle (Fig. 4)",
-                   "converges to (x-0.9)^2+(y-1.5)^2=1 at z=-0.5; radial and altitude RMS <= 1 cm",
-                   f"on the cycle {lc['converged_s']:.1f} s after leaving hover; radial RMS {lc['radial_rms_m'] * 1e3:.1f} mm, "
-                   f"altitude RMS {lc['altitude_rms_m'] * 1e3:.1f} mm",
-                   lc["radial_rms_m"] <= 0.01 and lc["altitude_rms_m"] <= 0.01
+                   "converges to (x-0.9)^2+(y-1.5)^2=1 at z=-0.5",
+                   f"converged (within {ON_CYCLE_M * 100:.0f} cm); radial and altitude RMS "
+                   f"<= {LC_RMS * 100:.0f} cm and max <= {LC_MAX * 100:.0f} cm",
+                   f"converged {lc['converged_s']:.1f} s after FOLLOW "
+                   f"({lc['converged_s'] + lc['entry_s']:.1f} s after leaving hover); radial RMS "
+                   f"{_mm(lc['radial_rms_m'])}, max {_mm(lc['radial_max_m'])}; altitude RMS "
+                   f"{_mm(lc['altitude_rms_m'])}, max {_mm(lc['altitude_max_m'])}",
+                   lc["radial_rms_m"] <= LC_RMS and lc["altitude_rms_m"] <= LC_RMS
+                   and lc["radial_max_m"] <= LC_MAX and lc["altitude_max_m"] <= LC_MAX
                    and math.isfinite(lc["converged_s"]), lc))
-    ratio = lcp["radial_rms_m"] / lc["radial_rms_m"]
-    out.append(Row("ablation: limit cycle without feed-forward",
-                   "PD only tracks worse (error ratio > 2)",
-                   f"radial RMS {lcp['radial_rms_m'] * 1e3:.1f} mm, ratio {ratio:.0f}", ratio > 2,
-                   {"radial_rms_m": lcp["radial_rms_m"], "ratio": ratio}))
+    for key, name, goal in (
+            ("limit_cycle_acc", "ablation: limit cycle, acceleration feed-forward only",
+             "tracks worse than full flatness (what jerk, snap and body rates add): radial "
+             f"RMS ratio > {RATIO:g}"),
+            ("limit_cycle_pd", "ablation: limit cycle without feed-forward",
+             f"PD only tracks worse: radial RMS ratio to full flatness > {RATIO:g}")):
+        ab = limit_cycle_figures(flown[key])
+        ratio = ab["radial_rms_m"] / lc["radial_rms_m"]
+        out.append(Row(name, "", goal,
+                       f"radial RMS {_mm(ab['radial_rms_m'])}, max {_mm(ab['radial_max_m'])}; "
+                       f"altitude RMS {_mm(ab['altitude_rms_m'])}, max "
+                       f"{_mm(ab['altitude_max_m'])}; ratio {ratio:.1f}", ratio > RATIO,
+                       {**ab, "ratio": ratio}))
     ls, lsp = spiral_figures(flown["log_spiral"]), spiral_figures(flown["log_spiral_pd"])
     out.append(Row("log spiral (Figs. 5-6)",
-                   "flown path on r = a e^(-0.2 theta) (RMS <= 2 cm), ends at [0.9, 1.5, -0.5] (<= 5 cm)",
+                   "flown path on r = a e^(-0.2 theta), into the centre [0.9, 1.5, -0.5]",
+                   "RMS from the spiral <= 2 cm; ends within 5 cm of the centre",
                    f"RMS {ls['spiral_rms_m'] * 1e3:.1f} mm from the spiral (a = {ls['spiral_a_m']:.2f} m); "
                    f"ends {ls['final_distance_m'] * 1e3:.0f} mm from the centre",
                    ls["spiral_rms_m"] <= 0.02 and ls["final_distance_m"] <= 0.05, ls))
     ratio = lsp["spiral_rms_m"] / ls["spiral_rms_m"]
-    out.append(Row("ablation: log spiral without feed-forward", "error ratio > 2",
-                   f"RMS {lsp['spiral_rms_m'] * 1e3:.1f} mm, ratio {ratio:.1f}", ratio > 2,
+    out.append(Row("ablation: log spiral without feed-forward", "", f"error ratio > {RATIO:g}",
+                   f"RMS {lsp['spiral_rms_m'] * 1e3:.1f} mm, ratio {ratio:.1f}", ratio > RATIO,
                    {"spiral_rms_m": lsp["spiral_rms_m"], "ratio": ratio}))
     for key, at, side in (("obstacle_a", paper.OBSTACLES[0], "left"),
                           ("obstacle_b", paper.OBSTACLES[1], "right")):
         ob = obstacle_figures(flown[key], at)
         ok = ob["side"] == side and ob["clearance_m"] >= paper.R_OB and ob["arrival_error_m"] <= 0.05
         out.append(Row(f"obstacle at {list(at[:2])} (Fig. 8)",
-                       f"passed on the {side}; clearance >= r_ob = {paper.R_OB} m; arrives within 5 cm",
+                       f"passed on the {side}, never inside r_ob; reaches the destination",
+                       f"r_ob = {paper.R_OB} m; arrives within 5 cm",
                        f"passed on the {ob['side']}, clearance {ob['clearance_m']:.3f} m, "
                        f"arrival error {ob['arrival_error_m'] * 1e3:.0f} mm", ok, ob))
         e_ff, e_pd = flow_path_rms(flown[key]), flow_path_rms(flown[key + "_pd"])
-        out.append(Row(f"ablation: obstacle at {list(at[:2])} without feed-forward",
-                       "deviation from the vector flow path: ratio > 2",
+        out.append(Row(f"ablation: obstacle at {list(at[:2])} without feed-forward", "",
+                       f"deviation from the vector flow path: ratio > {RATIO:g}",
                        f"{e_ff * 1e3:.1f} mm with, {e_pd * 1e3:.1f} mm without: ratio {e_pd / e_ff:.1f}",
-                       e_pd / e_ff > 2, {"flow_path_rms_m": e_ff, "flow_path_rms_pd_m": e_pd}))
+                       e_pd / e_ff > RATIO, {"flow_path_rms_m": e_ff, "flow_path_rms_pd_m": e_pd}))
     sweep = []
     for s in speeds:
         f = flown[f"sweep_{s:.2f}"]
         fig = limit_cycle_figures(f)
-        sweep.append((s, fig["radial_rms_m"], f.saturated, bool(f.failsafes)))
-    inside = [e for s, e, sat, fs in sweep if s <= 0.9 * s_max]
-    beyond = [(e, sat, fs) for s, e, sat, fs in sweep if s >= 1.15 * s_max]
-    good = all(e <= 0.02 for e in inside)
-    degraded = all((not math.isfinite(e)) or e > 3 * max(inside) or sat > 0.05 or fs
+        sweep.append((s, fig["radial_rms_m"], fig["radial_max_m"], f.saturated, bool(f.failsafes)))
+    inside = [(e, m) for s, e, m, sat, fs in sweep if s <= 0.9 * s_max]
+    beyond = [(e, sat, fs) for s, e, m, sat, fs in sweep if s >= 1.15 * s_max]
+    good = bool(inside) and all(e <= SWEEP_RMS and m <= SWEEP_MAX for e, m in inside)
+    worst = max((e for e, _ in inside), default=math.nan)
+    degraded = all((not math.isfinite(e)) or e > 3 * worst or sat > 0.05 or fs
                    for e, sat, fs in beyond) and bool(beyond)
     out.append(Row("speed sweep (certified max "
-                   f"{s_max:.2f} m/s)",
-                   "tracks (<= 2 cm) up to 0.9x the certified speed; degrades (saturation, "
-                   ">3x error or failsafe) beyond 1.15x",
-                   "; ".join(f"{s:.2f} m/s: {e * 1e3:.0f} mm, {sat * 100:.0f}% saturated"
-                             + (" (failsafe)" if fs else "") for s, e, sat, fs in sweep),
+                   f"{s_max:.2f} m/s)", "",
+                   f"tracks (radial RMS <= {SWEEP_RMS * 100:.0f} cm, max <= "
+                   f"{SWEEP_MAX * 100:.0f} cm) up to 0.9x the certified speed; degrades "
+                   "(saturation, >3x error or failsafe) beyond 1.15x",
+                   "; ".join(f"{s:.2f} m/s: RMS {e * 1e3:.0f} mm, max {m * 1e3:.0f} mm, "
+                             f"{sat * 100:.0f}% saturated" + (" (failsafe)" if fs else "")
+                             for s, e, m, sat, fs in sweep),
                    good and degraded,
                    {"certified_max_speed": s_max,
-                    "sweep": [{"speed": s, "radial_rms_m": e, "saturated": sat, "failsafe": fs}
-                              for s, e, sat, fs in sweep]}))
+                    "sweep": [{"speed": s, "radial_rms_m": e, "radial_max_m": m, "saturated": sat,
+                               "failsafe": fs} for s, e, m, sat, fs in sweep]}))
     return out
 
 
+PREAMBLE = f"""\
+# flatfield reproduce: the paper's simulations, in lockstep
+
+The paper (Zhou & Schwager, ICRA 2014) shows its simulations as figures only, with no
+error figure, time or threshold. *paper* is the outcome its figures show, checked as
+stated; every number in *goal* is this project's own (r_ob too: the paper names it
+without a value). Rows with no *paper* entry are this project's own runs.
+
+Tracking figures (limit cycle, its ablations, the speed sweep) are taken over a window
+fixed before the flight: from FOLLOW + {SETTLE_S:g} s (the entry's transient) to the end
+of the field, on the plant's ground truth. *converged* is the time after FOLLOW from
+which radial and altitude errors stay within {ON_CYCLE_M * 100:g} cm; it is reported
+beside the figures and never chooses their window.
+
+"""
+
+
 def markdown(table: list[Row]) -> str:
-    lines = ["| scenario | expected | measured | result |", "|---|---|---|---|"]
+    lines = ["| scenario | paper | goal | measured | result |", "|---|---|---|---|---|"]
     for r in table:
-        lines.append(f"| {r.name} | {r.expected} | {r.measured} | {'PASS' if r.passed else 'FAIL'} |")
-    return "\n".join(lines) + "\n"
+        lines.append(f"| {r.name} | {r.paper or '-'} | {r.goal} | {r.measured} | "
+                     f"{'PASS' if r.passed else 'FAIL'} |")
+    return PREAMBLE + "\n".join(lines) + "\n"
 
 
 # -- figures ----------------------------------------------------------------------------
@@ -305,7 +350,9 @@ def figures(out: Path, flown: dict[str, Flown], s_max: float, speeds) -> list[Pa
                   reference_label="limit cycle")
     ax.set_title("Fig. 4: limit cycle, from [0.5, 0.5, -0.5]")
     ax2 = fig.add_subplot(1, 2, 2)
-    for fl, label in ((f, "flatness feed-forward"), (fp, "PD only (ablation)")):
+    for fl, label in ((f, "flatness feed-forward"),
+                      (flown["limit_cycle_acc"], "acceleration feed-forward only (ablation)"),
+                      (fp, "PD only (ablation)")):
         rad, _ = _radial(fl)
         ax2.plot(fl.t - fl.t_follow, rad * 1e3, label=label, lw=1.0)
     ax2.set_xlim(left=0)
@@ -356,7 +403,7 @@ def figures(out: Path, flown: dict[str, Flown], s_max: float, speeds) -> list[Pa
 
     fig, ax = plt.subplots(figsize=(7, 4))
     errs = [limit_cycle_figures(flown[f"sweep_{s:.2f}"])["radial_rms_m"] * 1e3 for s in speeds]
-    ax.semilogy(speeds, errs, "o-", label="radial RMS after convergence (truth)")
+    ax.semilogy(speeds, errs, "o-", label=f"radial RMS, FOLLOW + {SETTLE_S:g} s to the end (truth)")
     ax.axvline(s_max, color="r", ls="--", label=f"certified max {s_max:.2f} m/s")
     ax.set_xlabel("limit-cycle speed, m/s")
     ax.set_ylabel("radial RMS error, mm")
