@@ -20,14 +20,18 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import itertools
 import json
 import logging
 import math
 import multiprocessing
+import resource
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+
+import numpy as np
 
 from companion.flight.autopilot import Flavour, flavour
 from companion.config import Config
@@ -47,6 +51,7 @@ log = logging.getLogger("flatfield.companion")
 
 EX_CONFIG = 78  # sysexits: a configuration (or vehicle set-up) the service cannot fly with
 NEIGHBOUR_PERIOD = 0.2  # s: how often the neighbours' repellers are re-composed
+LOOP_REPORT_S = 10.0  # s between the flight log's "loop" events (CPU, rate, jitter, latency)
 REISSUE = 1.0  # s: an autopilot action still wanted is asked again after this
 BACKOFF_MAX = 8.0  # s: a refused action is asked again after 1, 2, 4, then every 8 s
 ORIGIN_WAIT = 1.0  # s for GPS_GLOBAL_ORIGIN after asking (the autopilots answer at once)
@@ -102,9 +107,38 @@ class LoopStats:
     ticks: int = 0
     overruns: int = 0  # ticks started more than one period late
     setpoints: int = 0
+    poses_used: int = 0  # entries ever added to pose_to_setpoint
     periods: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
     compute: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
     pose_to_setpoint: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
+    _last: tuple | None = None  # (t, cpu s, ticks, overruns, poses_used) at the last report
+
+    def report(self, t: float, period: float) -> dict | None:
+        """The loop since the last report (None the first time): the process's CPU (all
+        its threads, from its own rusage) in % of one core, the achieved rate, late
+        ticks, the tick-start jitter against ``period`` and the latency from a mocap
+        pose's arrival to the first setpoint bytes that used it (ms, p50/p99)."""
+        ru = resource.getrusage(resource.RUSAGE_SELF)
+        now = (t, ru.ru_utime + ru.ru_stime, self.ticks, self.overruns, self.poses_used)
+        last, self._last = self._last, now
+        if last is None or t <= last[0]:
+            return None
+        wall, n, m = t - last[0], now[2] - last[2], now[4] - last[4]
+        jitter = [abs(x - period) * 1e3 for x in _newest(self.periods, n)]
+        latency = [x * 1e3 for x in _newest(self.pose_to_setpoint, m)]
+        return {"cpu_pct": round(100.0 * (now[1] - last[1]) / wall, 2),
+                "rate_hz": round(n / wall, 2), "overruns": now[3] - last[3],
+                "jitter_p50_ms": _percentile(jitter, 50), "jitter_p99_ms": _percentile(jitter, 99),
+                "latency_p50_ms": _percentile(latency, 50),
+                "latency_p99_ms": _percentile(latency, 99), "window_s": round(wall, 3)}
+
+
+def _newest(values: deque, n: int) -> list:
+    return list(itertools.islice(reversed(values), min(n, len(values))))
+
+
+def _percentile(values: list, q: float) -> float:
+    return round(float(np.percentile(values, q)), 4) if values else math.nan
 
 
 class CompanionService:
@@ -132,6 +166,7 @@ class CompanionService:
         self._forwarded_seq: int | None = None
         self._boot = clock()
         self._next_state = 0.0
+        self._next_report = 0.0  # the first report only marks its start
         self._latency_seq: int | None = None
         self._touchdown_seen: float | None = None
         self._ready = False
@@ -417,6 +452,7 @@ class CompanionService:
                 # Mocap arrival to the first setpoint that used it.
                 self._latency_seq = pose.seq
                 self.stats.pose_to_setpoint.append(self.clock() - pose.t_arrival)
+                self.stats.poses_used += 1
         self.stats.ticks += 1
         if not self._ready and out.log.estimate.health is Health.FRESH:
             # Link and mocap are open since start-up; ready once the estimate is too.
@@ -429,6 +465,13 @@ class CompanionService:
             self.bridge.publish_state(self._state(out.log))
         for tr in out.transitions:
             self._transition(tr)
+        if t >= self._next_report:
+            self._next_report = t + LOOP_REPORT_S
+            figures = self.stats.report(t, 1.0 / self.cfg.control.rate_hz)
+            if figures is not None:
+                self.flightlog.event(t, "loop", "loop: cpu {cpu_pct:.1f} %, {rate_hz:.1f} Hz, "
+                                     "jitter p99 {jitter_p99_ms:.2f} ms, pose to setpoint p99 "
+                                     "{latency_p99_ms:.2f} ms".format(**figures), **figures)
         if self.notifier is not None:
             self.notifier.watchdog()
 

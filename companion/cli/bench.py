@@ -14,6 +14,7 @@ TARGETS = {  # name -> (module, options for its measure())
     "plant": ("sitl_plant.bench", {}),
     "tick": ("companion.lab.bench", {"what": "tick"}),
     "loop": ("companion.lab.bench", {"what": "loop"}),
+    "cpu": ("companion.lab.bench", {"what": "cpu"}),
     "fleet": ("companion.lab.bench", {"what": "fleet"}),
     "soak": ("companion.lab.bench", {"what": "soak"}),
     "soak-realtime": ("companion.lab.bench", {"what": "soak_realtime"}),

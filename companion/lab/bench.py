@@ -1,4 +1,5 @@
-"""`flatfield bench tick` and `flatfield bench loop`: the companion's own figures.
+"""`flatfield bench tick`, `loop`, `cpu`, `soak`, `soak-realtime`, `fleet`: the
+companion's own figures.
 
 * tick: one control tick as the service runs it -- estimate predicted to now, the
   field's flow derivatives, the endogenous transform, the SE(3) controller, the
@@ -15,6 +16,8 @@
   (companion.lab.windows): a chunk is clipped to that, one wholly before it has none.
 * soak-realtime: a 10-minute flight of the service process on the plant process over
   UDP: the service's memory, its control rate and its logs' growth per 30 s (trends).
+* cpu: the service process flying the plant in real time (zenoh and logs on) at 200 and
+  500 Hz: its CPU in % of one core, tick-start jitter and pose-to-setpoint latency.
 * fleet: N vehicles as real processes on loopback with a zenoh router
   (companion.lab.loopback): missed control ticks and zenoh state samples lost.
 """
@@ -29,7 +32,8 @@ import numpy as np
 
 __all__ = ["measure", "format_table", "measure_tick", "measure_loop"]
 
-GOALS = {"tick_median_us": 100.0, "tick_p99_us": 300.0, "loop_jitter_p99_ms": 1.0}
+GOALS = {"tick_median_us": 100.0, "tick_p99_us": 300.0, "loop_jitter_p99_ms": 1.0,
+         "cpu_pct": {"200": 8.0, "500": 15.0}, "cpu_jitter_p99_ms": 0.5, "cpu_latency_p99_ms": 1.0}
 
 
 def _pct(values, q: float) -> float:
@@ -145,6 +149,9 @@ def measure(quick: bool = False, what: str = "tick") -> dict:
     if what == "fleet":
         return {"what": "fleet", "quick": quick, "goals": GOALS,
                 **measure_fleet(3 if quick else 10, 10.0 if quick else 20.0)}
+    if what == "cpu":
+        return {"what": "cpu", "quick": quick, "goals": GOALS,
+                **measure_cpu(20.0 if quick else 60.0)}
     if what == "tick":
         return {"what": "tick", "quick": quick, "goals": GOALS,
                 **measure_tick(5.0 if quick else 30.0)}
@@ -215,6 +222,19 @@ def format_table(f: dict) -> str:
             f"worst vehicle {f['missed_ticks_max'] * 100:.1f} %",
             f"  zenoh state samples lost: mean {f['state_loss_mean'] * 100:.2f} %, "
             f"worst vehicle {f['state_loss_max'] * 100:.2f} %"])
+    if f["what"] == "cpu":
+        lines = [f"service process CPU, flying the plant in real time ({f['seconds']:.0f} s of the "
+                 "limit cycle, mocap 120 Hz, zenoh, flight log and tlog on)"]
+        for rate, r in f["rates"].items():
+            lines.append(
+                f"  {float(rate):.0f} Hz: CPU {r['cpu_pct']:.1f} % of one core (worst 10 s "
+                f"{r['cpu_pct_max']:.1f} %; goal <= {g['cpu_pct'][rate]:.0f}), {r['rate_hz']:.1f} Hz "
+                f"achieved, {r['overruns']} late ticks; tick-start jitter p50 "
+                f"{r['jitter_p50_ms']:.3f} ms, p99 {r['jitter_p99_ms']:.3f} ms (goal <= "
+                f"{g['cpu_jitter_p99_ms']:.1f}); pose to setpoint p50 {r['latency_p50_ms']:.2f} ms, "
+                f"p99 {r['latency_p99_ms']:.2f} ms (goal <= {g['cpu_latency_p99_ms']:.0f})"
+                + (f"; stopped: {', '.join(r['stopped_processes'])}" if r["stopped_processes"] else ""))
+        return "\n".join(lines)
     if f["what"] == "tick":
         return "\n".join([
             "companion control tick" + (" (quick)" if f["quick"] else ""),
@@ -300,6 +320,80 @@ def measure_fleet(n: int, seconds: float, rate_hz: float = 100.0) -> dict:
             "missed_ticks_max": float(np.max(missed)) if missed else float("nan"),
             "state_loss_mean": float(np.mean(lost)) if lost else float("nan"),
             "state_loss_max": float(np.max(lost)) if lost else float("nan")}
+
+
+CPU_SETTLE_S = 5.0  # s after FOLLOW starts before the CPU window (the entry's compiles)
+
+
+def measure_cpu(seconds: float, rates=(200.0, 500.0)) -> dict:
+    """The service process as it flies: the plant, a zenoh router and the service each a
+    process of their own (companion.lab.loopback, one vehicle), mocap at 120 Hz, zenoh,
+    the flight log and the tlog on. Per control rate, the service's own "loop" events
+    (companion.service.LoopStats.report, every LOOP_REPORT_S) over ``seconds`` of the
+    limit cycle from FOLLOW + CPU_SETTLE_S: CPU in % of one core (its own rusage, all
+    its threads), tick-start jitter and mocap-arrival-to-setpoint latency (p50 as the
+    median of the reports', p99 as the worst report's)."""
+    import tempfile
+    from pathlib import Path
+
+    from companion.lab.loopback import fleet
+    from companion.service import LOOP_REPORT_S
+    from fields.paper import limit_cycle
+
+    arena = ((-0.2, 0.4, -1.0), (2.0, 2.6, -0.2))
+    out = {"seconds": seconds, "rates": {}}
+    for rate in rates:
+        with tempfile.TemporaryDirectory() as tmp:
+            folder = Path(tmp)
+            with fleet(folder, [limit_cycle()], rate_hz=rate, region=arena,
+                       physics_hz=1000.0) as f:
+                t_follow, deadline = None, time.monotonic() + 90.0
+                while t_follow is None and time.monotonic() < deadline and not f.dead():
+                    time.sleep(0.5)
+                    t_follow = _follow_time(folder / "flights")
+                if t_follow is None:
+                    raise RuntimeError(f"the service never followed the field: {f.dead()}")
+                t0 = t_follow + CPU_SETTLE_S
+                need = max(1, round(seconds / LOOP_REPORT_S))
+                w: list[dict] = []
+                while not f.dead() and len(w) < need:
+                    time.sleep(1.0)
+                    # Whole reports after t0 (each covers the window_s before its t).
+                    w = [e for e in _events(folder / "flights", "loop")
+                         if e["t"] - e["window_s"] >= t0 - 1e-6][:need]
+                dead = f.dead()
+        out["rates"][f"{rate:g}"] = {
+            "reports": len(w), "stopped_processes": dead,
+            "cpu_pct": float(np.mean([e["cpu_pct"] for e in w])) if w else float("nan"),
+            "cpu_pct_max": float(np.max([e["cpu_pct"] for e in w])) if w else float("nan"),
+            "rate_hz": float(np.mean([e["rate_hz"] for e in w])) if w else float("nan"),
+            "overruns": int(sum(e["overruns"] for e in w)),
+            "jitter_p50_ms": float(np.median([e["jitter_p50_ms"] for e in w])) if w else float("nan"),
+            "jitter_p99_ms": float(np.max([e["jitter_p99_ms"] for e in w])) if w else float("nan"),
+            "latency_p50_ms": float(np.median([e["latency_p50_ms"] for e in w])) if w else float("nan"),
+            "latency_p99_ms": float(np.max([e["latency_p99_ms"] for e in w])) if w else float("nan")}
+    return out
+
+
+def _events(flights, kind: str) -> list[dict]:
+    """The events of one kind from the (one) flight under ``flights``, as dicts."""
+    import json
+
+    out = []
+    for path in sorted(flights.glob("*/events.jsonl")):
+        for line in path.read_text().splitlines():
+            try:
+                e = json.loads(line)
+            except ValueError:  # a line being written
+                continue
+            if e.get("kind") == kind:
+                out.append(e)
+    return out
+
+
+def _follow_time(flights) -> float | None:
+    t = [e["t"] for e in _events(flights, "transition") if e.get("new") == "follow"]
+    return t[0] if t else None
 
 
 def _rss_mb(pid: int | str = "self") -> float:
