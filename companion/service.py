@@ -26,7 +26,9 @@ import logging
 import math
 import multiprocessing
 import resource
+import selectors
 import time
+from collections.abc import Coroutine
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -98,6 +100,21 @@ def load_field(spec: str) -> Field:
 def certify_region(cfg: Config) -> Box:
     """Where a field must be feasible: the configured certification box."""
     return Box(tuple(cfg.field.region_min), tuple(cfg.field.region_max), step=0.1)
+
+
+def event_loop() -> asyncio.AbstractEventLoop:
+    """The service's event loop: asyncio's selector loop on select(2), whose timeout is in
+    microseconds. On epoll (asyncio's default on Linux) the timeout is in whole
+    milliseconds, rounded up, so a control tick woken by it starts up to 1 ms late, and
+    waking early to poll for the rest costs a spinning core. select's limit (descriptors
+    below 1024) is far above the service's dozen sockets and files."""
+    return asyncio.SelectorEventLoop(selectors.SelectSelector())
+
+
+def run_service(main: Coroutine):
+    """Run ``main`` to completion on a fresh :func:`event_loop` (as asyncio.run)."""
+    with asyncio.Runner(loop_factory=event_loop) as runner:
+        return runner.run(main)
 
 
 @dataclasses.dataclass

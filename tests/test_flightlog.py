@@ -245,3 +245,33 @@ def test_log_summary_and_plot_on_a_recorded_flight(tmp_path, capsys):
     assert main(["log", "plot", str(path), "-o", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000
     assert main(["log", "summary", str(tmp_path)]) == 1  # not a flight folder
+
+
+def test_csv_export_reads_back_as_the_same_flight_and_a_cut_record_is_dropped(tmp_path):
+    """`flatfield log csv` writes what the binary records hold; a folder with that CSV
+    as its ticks.csv (as flights were logged before the binary records) reads back the
+    same; a record cut short by a kill is dropped, not misread."""
+    import shutil
+
+    rng = np.random.default_rng(2)
+    with FlightLog(tmp_path / "a", "uav1", keep=5) as flog:
+        for i in range(300):
+            flog.tick(_tick(rng, i))
+    rec = read_flight(flog.path)
+    old = tmp_path / "old" / flog.path.name
+    old.mkdir(parents=True)
+    shutil.copy(flog.path / "meta.json", old / "meta.json")
+    assert main(["log", "csv", str(flog.path), "-o", str(old / "ticks.csv")]) == 0
+    back = read_flight(old)
+    assert len(back) == len(rec) == 300 and back.skipped_rows == 0
+    for name in ("t", "est_position", "est_q", "ref_position", "ref_thrust", "sp_q", "sp_thrust_n"):
+        assert np.array_equal(getattr(back, name), getattr(rec, name), equal_nan=True), name
+    for name in ("mode", "est_health", "sp_form"):
+        assert list(getattr(back, name)) == list(getattr(rec, name)), name
+    assert np.array_equal(back.sp_saturated, rec.sp_saturated)
+    assert np.array_equal(back.extra["drag"], rec.extra["drag"], equal_nan=True)
+    with open(flog.path / "ticks.f64", "ab") as f:
+        f.write(b"\x00" * 13)  # the first bytes of a record, then the kill
+    cut = read_flight(flog.path)
+    assert len(cut) == 300 and cut.skipped_rows == 1
+    assert np.array_equal(cut.t, rec.t)

@@ -1,21 +1,29 @@
 """The flight log: one folder per flight with the control ticks, the events and a tlog.
 
     <root>/<vehicle>-<UTC yyyymmddTHHMMSS>-<n>/
-        meta.json      vehicle, flight number, start time, columns, caller's metadata
-        ticks.csv      one row per control tick (estimate, reference, setpoint, extras)
+        meta.json      vehicle, flight number, start time, columns, codes, caller's metadata
+        ticks.f64      one record per control tick (estimate, reference, setpoint,
+                       extras): meta's "columns" as little-endian float64, NaN where a
+                       tick has no value, text columns as indexes into meta's "codes"
         events.jsonl   one JSON object per event: {"t", "kind", "text", ...fields}
         flight.tlog    MAVLink as pymavlink writes tlogs: 8-byte big-endian UNIX usec + raw
+
+The tick records are binary: the control path only appends the tick's numbers to a
+buffer (formatting 50 numbers a tick as text cost more than the rest of the logging),
+and 200 Hz of ticks take 4.8 MB/min (50 columns of 8 bytes) instead of about 13 as text. ``flatfield log csv`` writes the
+same columns as CSV; flights logged as ticks.csv (before the binary records) still read.
 
 Writers only append to in-memory buffers (no system call on the control path); a writer
 thread moves them to the files every FLUSH_INTERVAL and on close, so a disk stall never
 blocks the event loop and a SIGKILL loses at most the last interval. Files are plain
-appends, so a killed flight leaves readable files whose last line may be cut short;
-:func:`read_flight` drops such a line.
+appends, so a killed flight leaves readable files whose last line or record may be cut
+short; :func:`read_flight` drops it.
 
 Times in ticks/events are the companion's monotonic clock (s); tlog stamps are UNIX usec.
 """
 from __future__ import annotations
 
+import array
 import csv
 import dataclasses
 import enum
@@ -33,17 +41,17 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.flight.values import TickLog, Transition
+from companion.flight.values import FlightMode, Health, SetpointForm, TickLog, Transition
 
 __all__ = ["FlightLog", "FlightRecord", "FlightEvent", "read_flight", "list_flights",
-           "TICK_COLUMNS", "FLUSH_INTERVAL"]
+           "TICK_COLUMNS", "FLUSH_INTERVAL", "write_csv"]
 
 log = logging.getLogger("companion.flightlog")
 
 FLUSH_INTERVAL = 0.5  # s between writes to disk (half the one-second loss budget)
 
 _V3, _Q = ("x", "y", "z"), ("w", "x", "y", "z")
-# The fixed columns of ticks.csv, in order; TickLog.extra keys follow.
+# The fixed columns of the tick records, in order; TickLog.extra keys follow.
 TICK_COLUMNS: tuple[str, ...] = (
     "t", "mode", "field_version",
     *(f"est_p{a}" for a in _V3), *(f"est_v{a}" for a in _V3), *(f"est_q{a}" for a in _Q),
@@ -53,43 +61,33 @@ TICK_COLUMNS: tuple[str, ...] = (
     *(f"sp_q{a}" for a in _Q), *(f"sp_w{a}" for a in _V3), "sp_thrust", "sp_thrust_n",
     "sp_form", "sp_saturated",
 )
-# Blank cells when a tick has no reference / setpoint.
+# NaN cells when a tick has no reference / setpoint.
 _N_REF = sum(c.startswith("ref_") for c in TICK_COLUMNS)
 _N_SP = sum(c.startswith("sp_") for c in TICK_COLUMNS)
 _FOLDER = re.compile(r"^(?P<vid>.+)-(?P<stamp>\d{8}T\d{6})-(?P<n>\d+)$")
+TICKS = "ticks.f64"
+# The text columns, stored as indexes into these (meta.json "codes", so a reader of a
+# later version with more modes still reads an older flight right).
+CODES = {"mode": [m.value for m in FlightMode], "est_health": [h.value for h in Health],
+         "sp_form": [f.value for f in SetpointForm]}
+_MODE = {m: float(i) for i, m in enumerate(FlightMode)}
+_HEALTH = {h: float(i) for i, h in enumerate(Health)}
+_FORM = {f: float(i) for i, f in enumerate(SetpointForm)}
+_NAN = math.nan
+_NO_REF, _NO_SP = (_NAN,) * _N_REF, (_NAN,) * _N_SP
 
 
-def _f(x: float) -> str:
-    return repr(float(x))  # shortest text that reads back to the same double
-
-
-def _fs(values) -> list[str]:
-    # repr(float(x)) for each, with no Python-level call per value (the control loop
-    # formats ~50 numbers a tick).
-    return list(map(repr, map(float, values)))
-
-
-def _row(tick: TickLog, extra: Sequence[str]) -> str:
-    e = tick.estimate
-    cells = [_f(tick.t), tick.mode.value, str(int(tick.field_version)),
-             *_fs(e.position + e.velocity + e.q + e.body_rates),
-             e.health.value, _f(e.position_sigma), _f(e.age)]
-    r = tick.reference
-    if r is None:
-        cells += [""] * _N_REF
-    else:
-        cells += _fs((*r.position, *r.velocity, *r.acceleration, r.yaw, *r.q, *r.body_rates,
-                      r.thrust))
-    s = tick.setpoint
-    if s is None:
-        cells += [""] * _N_SP
-    else:
-        cells += _fs((*s.q, *s.body_rates, s.thrust, s.thrust_n))
-        cells += [s.form.value, "1" if s.saturated else "0"]
-    for key in extra:
-        v = tick.extra.get(key)
-        cells.append("" if v is None else _f(v))
-    return ",".join(cells) + "\n"
+def _record(tick: TickLog, extra: Sequence[str]) -> tuple:
+    """The tick's numbers in TICK_COLUMNS order, then the extras (NaN where none)."""
+    e, r, s = tick.estimate, tick.reference, tick.setpoint
+    ref = _NO_REF if r is None else (*r.position, *r.velocity, *r.acceleration, r.yaw,
+                                     *r.q, *r.body_rates, r.thrust)
+    sp = _NO_SP if s is None else (*s.q, *s.body_rates, s.thrust, s.thrust_n,
+                                   _FORM[s.form], 1.0 if s.saturated else 0.0)
+    x = tick.extra
+    return (tick.t, _MODE[tick.mode], tick.field_version, *e.position, *e.velocity, *e.q,
+            *e.body_rates, _HEALTH[e.health], e.position_sigma, e.age, *ref, *sp,
+            *(_NAN if x.get(k) is None else x[k] for k in extra))
 
 
 def _jsonable(v):
@@ -141,10 +139,10 @@ class FlightLog:
         self._unknown_extra: set[str] = set()
         self._write_meta()
         self._lock = threading.Lock()
-        self._ticks: list[str] = []
+        self._ticks = array.array("d")
         self._events: list[str] = []
         self._tlog: list[bytes] = []
-        self._files = {"ticks": open(self.path / "ticks.csv", "w", encoding="utf-8", newline=""),
+        self._files = {"ticks": open(self.path / TICKS, "wb"),
                        "events": open(self.path / "events.jsonl", "w", encoding="utf-8"),
                        "tlog": open(self.path / "flight.tlog", "wb")}
         self.rows = 0
@@ -168,11 +166,11 @@ class FlightLog:
             unknown = tick.extra.keys() - self._known_extra - self._unknown_extra
             if unknown:
                 self._unknown_extra |= unknown
-                self.event(tick.t, "log", "extra values without a ticks.csv column",
+                self.event(tick.t, "log", "extra values without a tick column",
                            keys=sorted(unknown))
-        row = _row(tick, self._extra)
+        rec = _record(tick, self._extra)
         with self._lock:
-            self._ticks.append(row)
+            self._ticks.extend(rec)
         self.rows += 1
 
     def event(self, t: float, kind: str, text: str, **fields) -> None:
@@ -203,10 +201,9 @@ class FlightLog:
 
     def _write_header(self) -> None:
         self._meta["columns"] = [*TICK_COLUMNS, *self._extra]
+        self._meta["codes"] = CODES
         self._known_extra = frozenset(self._extra)
         self._write_meta()
-        with self._lock:
-            self._ticks.insert(0, ",".join(self._meta["columns"]) + "\n")
 
     def _writer(self) -> None:
         while not self._closed:
@@ -217,8 +214,10 @@ class FlightLog:
         """Write what is buffered (called by the writer thread; safe from any thread)."""
         with self._lock:
             ticks, events, tlog = self._ticks, self._events, self._tlog
-            self._ticks, self._events, self._tlog = [], [], []
-        for name, chunk in (("ticks", "".join(ticks)), ("events", "".join(events)),
+            self._ticks, self._events, self._tlog = array.array("d"), [], []
+        if ticks and struct.pack("=d", 1.0) != struct.pack("<d", 1.0):
+            ticks.byteswap()  # the records are little-endian on any host
+        for name, chunk in (("ticks", ticks.tobytes()), ("events", "".join(events)),
                             ("tlog", b"".join(tlog))):
             if not chunk:
                 continue
@@ -338,57 +337,33 @@ class FlightRecord:
         return len(self.t)
 
 
-_TEXT_COLUMNS = frozenset({"mode", "est_health", "sp_form"})
+_TEXT_COLUMNS = frozenset(CODES)
 
 
 def read_flight(path: Path | str) -> FlightRecord:
-    """Read a flight folder written by FlightLog; a cut-short last line is dropped (as is
-    any row that does not parse, counted in skipped_rows)."""
+    """Read a flight folder written by FlightLog; a cut-short last record is dropped (as
+    is any CSV row that does not parse, counted in skipped_rows)."""
     path = Path(path)
     try:
         meta = json.loads((path / "meta.json").read_text())
     except (OSError, json.JSONDecodeError):
         meta = {}
-    ticks = path / "ticks.csv"
-    text = ticks.read_text(encoding="utf-8", errors="replace") if ticks.exists() else ""
-    lines = text.splitlines()
-    skipped = 0
-    if lines and not text.endswith("\n"):
-        lines.pop()  # written up to the kill: incomplete
-        skipped += 1
-    reader = csv.reader(lines)
-    header = next(reader, None) or list(meta.get("columns", TICK_COLUMNS))
-    numeric = [i for i, name in enumerate(header) if name not in _TEXT_COLUMNS]
-    text_idx = {name: header.index(name) for name in _TEXT_COLUMNS if name in header}
-    values: list[list[float]] = []
-    texts: list[list[str]] = []
-    nan = math.nan
-    for cells in reader:
-        if len(cells) != len(header):
-            skipped += 1
-            continue
-        try:
-            values.append([float(cells[i]) if cells[i] else nan for i in numeric])
-        except ValueError:
-            skipped += 1
-            continue
-        texts.append([cells[i] for i in text_idx.values()])
-    n = len(values)
-    m = np.array(values, dtype=float).reshape(n, len(numeric))
-    where = {header[i]: k for k, i in enumerate(numeric)}
+    if (path / TICKS).exists() or not (path / "ticks.csv").exists():
+        header, m, texts, skipped = _read_records(path / TICKS, meta)
+    else:
+        header, m, texts, skipped = _read_csv(path / "ticks.csv", meta)
+    n = len(m)
+    where = {name: i for i, name in enumerate(header)}
 
     def nums(*names: str) -> np.ndarray:
-        a = np.full((n, len(names)), nan)
+        a = np.full((n, len(names)), math.nan)
         for j, name in enumerate(names):
             if name in where:
                 a[:, j] = m[:, where[name]]
         return a[:, 0] if len(names) == 1 else a
 
     def strs(name: str) -> np.ndarray:
-        if name not in text_idx:
-            return np.full(n, "", dtype=str)
-        k = list(text_idx).index(name)
-        return np.array([r[k] for r in texts], dtype=str).reshape(n)
+        return texts.get(name, np.full(n, "", dtype=str))
 
     sp_qw = nums("sp_qw")
     extra_cols = [c for c in header if c not in TICK_COLUMNS]
@@ -410,6 +385,83 @@ def read_flight(path: Path | str) -> FlightRecord:
         sp_saturated=nums("sp_saturated") == 1.0,
         extra={c: nums(c) for c in extra_cols},
         events=_read_events(path / "events.jsonl"), skipped_rows=skipped)
+
+
+def _read_records(path: Path, meta: dict) -> tuple[list, np.ndarray, dict, int]:
+    """(header, numbers (records x columns; NaN in text columns), text columns, records
+    cut short) of a ticks.f64 file."""
+    header = list(meta.get("columns", TICK_COLUMNS))
+    raw = path.read_bytes() if path.exists() else b""
+    width = 8 * len(header)
+    whole = len(raw) // width * width
+    m = np.frombuffer(raw[:whole], dtype="<f8").reshape(-1, len(header)).astype(float)
+    texts = {}
+    for name, codes in meta.get("codes", CODES).items():
+        if name in header:
+            i = header.index(name)
+            k = m[:, i]
+            ok = np.isfinite(k) & (k >= 0) & (k < len(codes))
+            names = np.array([*codes, ""], dtype=str)  # "" for NaN (no setpoint) or unknown
+            texts[name] = names[np.where(ok, k, len(codes)).astype(int)]
+            m[:, i] = math.nan
+    return header, m, texts, int(whole != len(raw))
+
+
+def _read_csv(path: Path, meta: dict) -> tuple[list, np.ndarray, dict, int]:
+    """The same from a ticks.csv (flights logged before the binary records)."""
+    text = path.read_text(encoding="utf-8", errors="replace")
+    lines = text.splitlines()
+    skipped = 0
+    if lines and not text.endswith("\n"):
+        lines.pop()  # written up to the kill: incomplete
+        skipped += 1
+    reader = csv.reader(lines)
+    header = next(reader, None) or list(meta.get("columns", TICK_COLUMNS))
+    text_idx = [i for i, name in enumerate(header) if name in _TEXT_COLUMNS]
+    values: list[list[float]] = []
+    texts: list[list[str]] = []
+    for cells in reader:
+        if len(cells) != len(header):
+            skipped += 1
+            continue
+        try:
+            values.append([math.nan if (not c or i in text_idx) else float(c)
+                           for i, c in enumerate(cells)])
+        except ValueError:
+            skipped += 1
+            continue
+        texts.append([cells[i] for i in text_idx])
+    m = np.array(values, dtype=float).reshape(len(values), len(header))
+    cols = {header[i]: np.array([r[k] for r in texts], dtype=str).reshape(len(texts))
+            for k, i in enumerate(text_idx)}
+    return header, m, cols, skipped
+
+
+def write_csv(rec: FlightRecord, out) -> int:
+    """The flight's ticks as CSV to the text stream ``out`` (the columns of meta.json,
+    text columns as text, empty cells where a tick had no value); returns the rows."""
+    cols = {"t": rec.t, "mode": rec.mode, "field_version": rec.field_version.astype(float),
+            "est_health": rec.est_health, "est_sigma": rec.est_sigma, "est_age": rec.est_age,
+            "ref_yaw": rec.ref_yaw, "ref_thrust": rec.ref_thrust, "sp_thrust": rec.sp_thrust,
+            "sp_thrust_n": rec.sp_thrust_n, "sp_form": rec.sp_form,
+            "sp_saturated": np.where(rec.has_setpoint, rec.sp_saturated.astype(float), math.nan),
+            **rec.extra}
+    for prefix, arr, axes in (("est_p", rec.est_position, _V3), ("est_v", rec.est_velocity, _V3),
+                              ("est_q", rec.est_q, _Q), ("est_w", rec.est_rates, _V3),
+                              ("ref_p", rec.ref_position, _V3), ("ref_v", rec.ref_velocity, _V3),
+                              ("ref_a", rec.ref_acceleration, _V3), ("ref_q", rec.ref_q, _Q),
+                              ("ref_w", rec.ref_rates, _V3), ("sp_q", rec.sp_q, _Q),
+                              ("sp_w", rec.sp_rates, _V3)):
+        for j, a in enumerate(axes):
+            cols[f"{prefix}{a}"] = arr[:, j]
+    header = list(rec.meta.get("columns", [*TICK_COLUMNS, *rec.extra]))
+    data = [cols[name] for name in header]
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(header)
+    for i in range(len(rec)):
+        w.writerow([c[i] if isinstance(c[i], str) else ("" if c[i] != c[i] else repr(float(c[i])))
+                    for c in data])
+    return len(rec)
 
 
 def _read_events(path: Path) -> tuple[FlightEvent, ...]:

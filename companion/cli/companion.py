@@ -20,6 +20,7 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from companion.config import ConfigError, describe, load_config
+    from companion.service import run_service
 
     try:
         cfg = load_config(args.config)
@@ -45,7 +46,7 @@ def run(args) -> int:
     root.addHandler(logging.handlers.QueueHandler(records))
     writer.start()
     try:
-        return asyncio.run(_main(cfg))
+        return run_service(_main(cfg))
     finally:
         writer.stop()  # writes what is queued
 

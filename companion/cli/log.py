@@ -1,4 +1,5 @@
-"""`flatfield log summary|plot FLIGHT_DIR`: what a recorded flight did, in figures or a PNG."""
+"""`flatfield log summary|plot|csv FLIGHT_DIR`: what a recorded flight did, in figures, a
+PNG, or its ticks as CSV."""
 from __future__ import annotations
 
 import argparse
@@ -8,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.adapters.flightlog import FlightRecord, read_flight
+from companion.adapters.flightlog import TICKS, FlightRecord, read_flight, write_csv
 from fields.rotation import quat_to_matrix
 
 
@@ -19,6 +20,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     plot = sub.add_parser("plot", help="3-D track and error / command time plots (PNG)")
     plot.add_argument("flight", help="flight folder")
     plot.add_argument("-o", "--out", help="PNG file to write (default FLIGHT/flight.png)")
+    export = sub.add_parser("csv", help="the ticks as CSV, one row per control tick")
+    export.add_argument("flight", help="flight folder")
+    export.add_argument("-o", "--out", help="CSV file to write (default: standard output)")
 
 
 @dataclass(frozen=True)
@@ -145,12 +149,20 @@ def flight_figure(rec: FlightRecord):
 
 def run(args: argparse.Namespace) -> int:
     path = Path(args.flight)
-    if not (path / "ticks.csv").exists():
-        print(f"flatfield log: {path}: not a flight folder (no ticks.csv)", file=sys.stderr)
+    if not ((path / TICKS).exists() or (path / "ticks.csv").exists()):
+        print(f"flatfield log: {path}: not a flight folder (no {TICKS})", file=sys.stderr)
         return 1
     rec = read_flight(path)
     if args.action == "summary":
         print(format_summary(rec, summarize(rec)))
+        return 0
+    if args.action == "csv":
+        if not args.out:
+            write_csv(rec, sys.stdout)
+            return 0
+        with open(args.out, "w", encoding="utf-8", newline="") as f:
+            n = write_csv(rec, f)
+        print(f"wrote {args.out} ({n} rows)", file=sys.stderr)
         return 0
     out = Path(args.out) if args.out else path / "flight.png"
     fig = flight_figure(rec)

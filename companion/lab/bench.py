@@ -88,7 +88,7 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
 
     from companion.config import config_from_dict
     from companion.lab.demo import _spawn, _stop, free_port
-    from companion.service import CompanionService
+    from companion.service import CompanionService, run_service
     from companion.flight.values import FlightMode
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -126,7 +126,7 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
             raise RuntimeError(f"the service stopped before following (exit {task.result()})")
 
         try:
-            periods, latency, compute, ticks, overruns = asyncio.run(main())
+            periods, latency, compute, ticks, overruns = run_service(main())
         finally:
             _stop(plant)
     period = 1.0 / rate_hz
