@@ -31,33 +31,69 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
+from scipy.linalg import lapack
 
 from companion.flight.values import Estimate, Health, MocapPose
 from fields.flatness import G0
-from fields.rotation import axis_angle_to_quat, hat, quat_multiply, quat_to_matrix, quat_to_rotvec
 
 __all__ = ["EstimatorParams", "Estimator", "PoseVerdict"]
 
-_H_POSE = np.hstack([np.eye(6), np.zeros((6, 6))])
-_H_POSE[3:6, 0:6] = 0.0
-_H_POSE[3:6, 6:9] = np.eye(3)
-_H_RATE = np.hstack([np.zeros((3, 9)), np.eye(3)])
-_I3, _I12 = np.eye(3), np.eye(12)
-_HAT_E3 = hat([0.0, 0.0, 1.0])
+# Both measurements observe states directly: a pose the position and attitude error, the
+# autopilot's rates the body rates. The filter indexes P with them (P H^T is P[:, idx])
+# instead of multiplying by H.
+_POSE_IDX = (0, 1, 2, 6, 7, 8)
+_RATE_IDX = (9, 10, 11)
+_H_POSE = np.eye(12)[list(_POSE_IDX)]
+_H_RATE = np.eye(12)[list(_RATE_IDX)]
 
 
-def _block(*pairs) -> np.ndarray:
-    """12x12 with identity 3x3 blocks at the given (row block, column block) pairs."""
-    m = np.zeros((12, 12))
-    for i, j in pairs:
-        m[3 * i:3 * i + 3, 3 * j:3 * j + 3] = _I3
-    return m
+def _flat(*cells) -> np.ndarray:
+    """Row-major flat indices of (row, column) cells of a 12x12 array."""
+    return np.array([12 * i + j for i, j in cells])
 
 
-# Process-noise structure: position/velocity from white acceleration, attitude/rate
-# from white rate change (blocks 0 p, 1 v, 2 attitude, 3 rate).
-_Q_PP, _Q_PV, _Q_VV = _block((0, 0)), _block((0, 1), (1, 0)), _block((1, 1))
-_Q_AA, _Q_AW, _Q_WW = _block((2, 2)), _block((2, 3), (3, 2)), _block((3, 3))
+# The entries of F that change with dt, thrust, attitude and rates (all others are the
+# identity's), in the order _predict_to writes them: dp/dv = dt I; dv/dtheta =
+# (f/m) R hat(e3) dt, whose columns are R[:, 1], -R[:, 0] and 0; dtheta/dtheta =
+# I - hat(w) dt; dtheta/dw = dt I.
+_F_CELLS = _flat((0, 3), (1, 4), (2, 5),
+                 (3, 6), (4, 6), (5, 6), (3, 7), (4, 7), (5, 7),
+                 (6, 7), (6, 8), (7, 6), (7, 8), (8, 6), (8, 7),
+                 (6, 9), (7, 10), (8, 11))
+# Process noise: position/velocity from white acceleration, attitude/rate from white
+# rate change; the nonzero entries of Q, in the order _predict_to writes them (the
+# diagonal of p, v, attitude, rate, then the p-v and attitude-rate cross terms).
+_Q_CELLS = _flat(*[(i, i) for i in range(12)],
+                 *[(i, i + 3) for i in (0, 1, 2)], *[(i + 3, i) for i in (0, 1, 2)],
+                 *[(i, i + 3) for i in (6, 7, 8)], *[(i + 3, i) for i in (6, 7, 8)])
+_FQ_CELLS = np.concatenate([_F_CELLS, 144 + _Q_CELLS])  # into F and Q stacked
+# The LAPACK Cholesky factorisation and solve behind scipy.linalg.cho_factor/cho_solve,
+# without their per-call argument checks (at 6x6 those cost ten times the factorisation).
+_potrf, _potrs = lapack.dpotrf, lapack.dpotrs
+
+
+class _Selection:
+    """A measurement of states themselves: ``H = I[idx]`` and noise R, with the constant
+    arrays of its update built once. filterpy's Joseph form is one sandwich here:
+    ``(I - K H) P (I - K H)^T + K R K^T = B D B^T`` with ``B = [I - K H | K] =
+    B0 - K [H | -I]`` and ``D = diag(P, R)``."""
+
+    def __init__(self, idx, R: np.ndarray) -> None:
+        m = len(idx)
+        self.idx = np.asarray(idx)
+        self.R = R
+        self.H = np.eye(12)[self.idx]
+        self.B0 = np.hstack([np.eye(12), np.zeros((12, m))])
+        self.HI = np.hstack([self.H, -np.eye(m)])
+        self.D = np.zeros((12 + m, 12 + m))
+        self.D[12:, 12:] = R
+        self.D_P = self.D[:12, :12]  # P is copied here per update
+
+    def joseph(self, P: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """``(I - K H) P (I - K H)^T + K R K^T``, for any gain K."""
+        B = self.B0 - K.dot(self.HI)  # [I - K H | K]
+        np.copyto(self.D_P, P)
+        return B.dot(self.D).dot(B.T)
 
 
 @dataclass(frozen=True)
@@ -90,78 +126,150 @@ class PoseVerdict:
 
 
 class _EKF(ExtendedKalmanFilter):
-    """filterpy's EKF with the nonlinear propagation of the nominal state."""
+    """filterpy's EKF with the nonlinear propagation of the nominal state.
 
-    def __init__(self) -> None:
+    The nominal state (p, v, q, w) is kept as tuples of floats: the per-tick prediction
+    works on them, and numpy's per-call cost would dominate on 3-vectors. The error
+    state ``x`` is zero outside an update (it is injected into the nominal and reset).
+    :meth:`predict_covariance` and :meth:`update_selected` are filterpy's ``predict`` and
+    ``update`` for this filter, in place on preallocated arrays: ``F`` and ``Q`` are
+    written entry by entry, an update's ``S`` is solved by Cholesky, and ``H`` (which
+    only selects states) becomes indexing. They leave ``x``, ``P``, ``F``, ``Q``, ``R``,
+    ``S``, ``K`` and ``y`` as filterpy would, but not its prior/posterior snapshots.
+    """
+
+    def __init__(self, R: np.ndarray | None = None) -> None:
         super().__init__(dim_x=12, dim_z=6)
-        self.p = np.zeros(3)
-        self.v = np.zeros(3)
-        self.q = np.array([1.0, 0.0, 0.0, 0.0])
-        self.w = np.zeros(3)
+        self.p = (0.0, 0.0, 0.0)
+        self.v = (0.0, 0.0, 0.0)
+        self.q = (1.0, 0.0, 0.0, 0.0)
+        self.w = (0.0, 0.0, 0.0)
+        if R is not None:
+            self.R = R  # the pose noise, built once
+        FQ = np.zeros((2, 12, 12))
+        self.F, self.Q = FQ[0], FQ[1]  # written in place, both with one gather
+        self.F[:] = np.eye(12)
+        self._FQ_flat = FQ.reshape(-1)
+        self._FP = np.empty((12, 12))
+
+    def predict_covariance(self) -> None:
+        """``P = F P F^T + Q`` in place (filterpy's predict; the error state is zero)."""
+        P = self.P
+        np.dot(self.F, P, out=self._FP)
+        np.dot(self._FP, self.F.T, out=P)
+        P += self.Q
+
+    def update_selected(self, z: np.ndarray, m: _Selection, gate: float | None = None):
+        """filterpy's update for the measurement m (``H = I[idx]``), with its Joseph-form
+        covariance ``P = (I - K H) P (I - K H)^T + K R K^T``.
+
+        Returns ``(d2, dx)``: with a gate, the innovation's squared Mahalanobis distance
+        ``z^T S^-1 z`` from the same Cholesky factor as the gain (None without), and the
+        error-state correction ``K z`` as a list, or None (and no change) when
+        ``d2 > gate``.
+        """
+        P, idx = self.P, m.idx
+        PHT = P.take(idx, 1)  # P H^T (take: numpy's cheapest gather on small arrays)
+        S = PHT.take(idx, 0)
+        S += m.R  # H P H^T + R
+        c, info = _potrf(S)
+        d2 = None
+        if gate is not None:
+            Sz = _potrs(c, z)[0] if info == 0 else np.linalg.solve(S, z)
+            d2 = float(z.dot(Sz))
+            if d2 > gate:
+                self.S = S
+                return d2, None
+        # P H^T S^-1 (a general solve if S is not positive definite: a broken P)
+        K = (_potrs(c, PHT.T)[0] if info == 0 else np.linalg.solve(S, PHT.T)).T
+        self.P = m.joseph(P, K)
+        self.S, self.K, self.y = S, K, z
+        return d2, K.dot(z).tolist()
 
 
 class Estimator:
     """Pure estimator: feed it poses, rates and thrust commands with their times."""
 
+    _filter = _EKF  # the filter class (a test swaps in filterpy's own update and predict)
+
     def __init__(self, params: EstimatorParams | None = None) -> None:
-        self.params = params or EstimatorParams()
+        self.params = pz = params or EstimatorParams()
         self.kf: _EKF | None = None
         self.t = -math.inf  # filter time (newest fused measurement)
         self.last_pose_t = -math.inf
         self.last_seq: int | None = None
-        self.thrust_n = self.params.mass * self.params.g  # hover until told otherwise
+        self.thrust_n = pz.mass * pz.g  # hover until told otherwise
         self._thrust_log: deque[tuple[float, float]] = deque(maxlen=256)
-        self._rates: deque[tuple[float, np.ndarray]] = deque(maxlen=256)  # not yet fused
-        self._rejected: deque[tuple[float, np.ndarray]] = deque(maxlen=64)  # consecutive outliers
+        self._rates: deque[tuple[float, tuple]] = deque(maxlen=256)  # not yet fused
+        self._rejected: deque[tuple[float, tuple]] = deque(maxlen=64)  # consecutive outliers
         self.on_ground = False
         self.counts = {k: 0 for k in ("fused", "duplicate", "out_of_order", "invalid",
                                       "not_tracked", "outlier", "reset", "rates")}
+        # The two measurements (H, R and the arrays of their update), built once.
+        self._pose = _Selection(_POSE_IDX, np.diag([pz.sigma_position ** 2] * 3 +
+                                                   [pz.sigma_attitude ** 2] * 3))
+        self._rate = _Selection(_RATE_IDX, np.eye(3) * pz.sigma_rate ** 2)
+        self._mass, self._g = pz.mass, pz.g
+        self._qa, self._qw = pz.accel_noise ** 2, pz.rate_noise ** 2
+        self._last: Estimate | None = None  # the latest estimate, until an input changes
 
     # -- inputs ------------------------------------------------------------------------
     def set_thrust(self, t: float, thrust_n: float) -> None:
-        """The collective thrust (N) commanded from time t on."""
+        """The collective thrust (N) commanded from time t on (commands in time order)."""
         if math.isfinite(thrust_n):
-            self._thrust_log.append((t, thrust_n))
+            self._last = None
+            self._thrust_log.append((t, float(thrust_n)))
 
     def add_pose(self, pose: MocapPose) -> str:
         """Fuse one mocap pose; returns a :class:`PoseVerdict` value."""
         pz = self.params
         if not pose.tracking_valid:
             return self._count(PoseVerdict.NOT_TRACKED)
-        p = np.asarray(pose.position, dtype=float)
-        q = np.asarray(pose.q, dtype=float)
-        n = float(np.linalg.norm(q)) if np.all(np.isfinite(q)) else math.nan
-        if not (np.all(np.isfinite(p)) and math.isfinite(pose.t)
-                and abs(n - 1.0) <= pz.max_quat_norm_error):
+        x, y, z = pose.position
+        x, y, z = float(x), float(y), float(z)
+        qw, qx, qy, qz = pose.q
+        qw, qx, qy, qz = float(qw), float(qx), float(qy), float(qz)
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)  # NaN or inf for such parts
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+                and math.isfinite(pose.t) and abs(n - 1.0) <= pz.max_quat_norm_error):
             return self._count(PoseVerdict.INVALID)  # NaN, inf, or a denormalised q
-        q = q / n
+        qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
         if self.last_seq is not None and pose.seq == self.last_seq:
             return self._count(PoseVerdict.DUPLICATE)
         if pose.t <= self.last_pose_t or pose.t < self.t:
             return self._count(PoseVerdict.OUT_OF_ORDER)
+        self._last = None
         if self.kf is None:
-            self._initialise(pose.t, p, q)
+            self._initialise(pose.t, (x, y, z), (qw, qx, qy, qz))
             self.last_seq = pose.seq
             return self._count(PoseVerdict.FUSED)
         self._fuse_rates_until(pose.t)
         self._predict_to(pose.t)
         kf = self.kf
-        dtheta = quat_to_rotvec(quat_multiply(kf.q * [1, -1, -1, -1], q))
-        z = np.concatenate([p - kf.p, dtheta])  # innovation (the error state is zero)
-        R = np.diag([pz.sigma_position ** 2] * 3 + [pz.sigma_attitude ** 2] * 3)
-        S = _H_POSE @ kf.P @ _H_POSE.T + R
-        d2 = float(z @ np.linalg.solve(S, z))
-        if d2 > pz.gate_chi2:
-            return self._outlier(pose, p, q)
+        # Innovation (the error state is zero): position, and Log(q_hat^-1 q_m).
+        aw, ax, ay, az = kf.q
+        ew = aw * qw + ax * qx + ay * qy + az * qz
+        ex = aw * qx - ax * qw - ay * qz + az * qy
+        ey = aw * qy + ax * qz - ay * qw - az * qx
+        ez = aw * qz - ax * qy + ay * qx - az * qw
+        m = math.sqrt(ew * ew + ex * ex + ey * ey + ez * ez)
+        if ew < 0:
+            m = -m  # the shorter way round
+        ew, ex, ey, ez = ew / m, ex / m, ey / m, ez / m
+        s = math.sqrt(ex * ex + ey * ey + ez * ez)
+        k = 2.0 * math.atan2(s, ew) / s if s > 1e-12 else 2.0
+        p0, p1, p2 = kf.p
+        innovation = np.array((x - p0, y - p1, z - p2, ex * k, ey * k, ez * k))
+        _, dx = kf.update_selected(innovation, self._pose, pz.gate_chi2)
+        if dx is None:
+            return self._outlier(pose, (x, y, z), (qw, qx, qy, qz))
         self._rejected.clear()
-        kf.x[:] = 0.0
-        kf.update(z[:, None], lambda x: _H_POSE, lambda x: _H_POSE @ x, R=R)
-        self._inject()
+        self._inject(dx)
         self.last_pose_t = pose.t
         self.last_seq = pose.seq
         return self._count(PoseVerdict.FUSED)
 
-    def _outlier(self, pose: MocapPose, p: np.ndarray, q: np.ndarray) -> str:
+    def _outlier(self, pose: MocapPose, p: tuple, q: tuple) -> str:
         """A gated pose. One is a glitch; a run of them lasting ``reset_after`` s that
         agree with each other means the filter, not the mocap, is wrong (an unmodelled
         force, a thrust model far off): re-initialise on the poses, as EKF2 resets on
@@ -174,7 +282,7 @@ class Estimator:
         steps = np.linalg.norm(np.diff([x for _, x in self._rejected], axis=0), axis=1)
         if steps.max() > self.params.max_jump_speed * span:  # scattered: keep rejecting
             return self._count(PoseVerdict.OUTLIER)
-        v = (p - first_p) / span
+        v = tuple((a - b) / span for a, b in zip(p, first_p))
         self._rejected.clear()
         self._initialise(pose.t, p, q)
         self.kf.v = v
@@ -184,7 +292,10 @@ class Estimator:
     def set_on_ground(self, on_ground: bool) -> None:
         """The autopilot's landed state: on the ground the ground holds the vehicle, so
         the thrust model must not predict it sinking (or sliding) below idle thrust."""
-        self.on_ground = bool(on_ground)
+        on_ground = bool(on_ground)
+        if on_ground != self.on_ground:
+            self._last = None
+            self.on_ground = on_ground
 
     def add_rates(self, t: float, rates) -> bool:
         """Queue autopilot-measured body rates (rad/s, FRD) valid at time t.
@@ -194,146 +305,182 @@ class Estimator:
         in flight and drop them as out of order. So rates wait in time order and are
         fused just before the first pose later than them, or once they are older than
         ``rate_hold`` (a mocap dropout must not starve the filter of them)."""
-        w = np.asarray(rates, dtype=float)
-        if self.kf is None or not np.all(np.isfinite(w)) or t <= self.t:
+        wx, wy, wz = rates
+        w = (float(wx), float(wy), float(wz))
+        if (self.kf is None or not (math.isfinite(w[0]) and math.isfinite(w[1])
+                                    and math.isfinite(w[2])) or t <= self.t):
             return False
         if self._rates and t <= self._rates[-1][0]:
             return False  # out of order, or the sample already queued
+        self._last = None
         self._rates.append((t, w))
         self._fuse_rates_until(t - self.params.rate_hold)
         return True
 
     def _fuse_rates_until(self, t: float) -> None:
-        while self._rates and self._rates[0][0] <= t:
-            ts, w = self._rates.popleft()
+        rates = self._rates
+        while rates and rates[0][0] <= t:
+            ts, (wx, wy, wz) = rates.popleft()
             self._predict_to(ts)
             kf = self.kf
-            kf.x[:] = 0.0
-            kf.update((w - kf.w)[:, None], lambda x: _H_RATE, lambda x: _H_RATE @ x,
-                      R=np.eye(3) * self.params.sigma_rate ** 2)
-            self._inject()
+            w0, w1, w2 = kf.w
+            _, dx = kf.update_selected(np.array((wx - w0, wy - w1, wz - w2)), self._rate)
+            self._inject(dx)
             self.counts["rates"] += 1
 
     # -- outputs -----------------------------------------------------------------------
     def estimate(self, t: float) -> Estimate:
         """The state predicted to time t (no change to the filter)."""
+        last = self._last
+        if last is not None and last.t == t:
+            return last  # asked again before any input: the same (immutable) estimate
         pz = self.params
         if self.kf is None:
             return Estimate(t, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0),
                             (0.0, 0.0, 0.0), Health.LOST, math.inf, math.inf)
         kf = self.kf
-        p, v, q = tuple(kf.p.tolist()), tuple(kf.v.tolist()), tuple(kf.q.tolist())
+        p, v, q = kf.p, kf.v, kf.q
         # Forward through the queued rate samples: the newest is the best rate for now.
-        w = tuple((self._rates[-1][1] if self._rates else kf.w).tolist())
-        for dt, f in self._segments(self.t, t):
-            if dt > 0:
-                p, v, q = self._step(p, v, q, w, f, dt)
+        w = self._rates[-1][1] if self._rates else kf.w
+        if t > self.t:
+            for dt, f in self._segments(self.t, t):
+                if dt > 0:
+                    p, v, q = self._step(p, v, q, w, f, dt)
         age = t - self.last_pose_t
-        var = float(max(kf.P[0, 0], kf.P[1, 1], kf.P[2, 2]))
+        P = kf.P
+        var = max(P.item(0, 0), P.item(1, 1), P.item(2, 2))
         ahead = max(t - self.t, 0.0)
-        sigma = math.sqrt(var + (pz.accel_noise ** 2) * ahead ** 3 / 3.0)
+        sigma = math.sqrt(var + self._qa * ahead ** 3 / 3.0)
         if age <= pz.coast_after:
             health = Health.FRESH
         elif age <= pz.lost_after and sigma <= pz.lost_sigma:
             health = Health.COASTING
         else:
             health = Health.LOST
-        return Estimate(t, p, v, q, w, health, sigma, age)
+        self._last = e = Estimate(t, p, v, q, w, health, sigma, age)
+        return e
 
     # -- internals ---------------------------------------------------------------------
     def _count(self, verdict: str) -> str:
         self.counts[verdict] += 1
         return verdict
 
-    def _initialise(self, t: float, p: np.ndarray, q: np.ndarray) -> None:
+    def _initialise(self, t: float, p: tuple, q: tuple) -> None:
         pz = self.params
-        kf = _EKF()
-        kf.p, kf.q = p.copy(), q.copy()
+        kf = self._filter(self._pose.R.copy())
+        kf.p, kf.q = tuple(p), tuple(q)
         kf.P = np.diag([pz.sigma_position ** 2] * 3 + [0.5 ** 2] * 3 +
                        [pz.sigma_attitude ** 2] * 3 + [0.5 ** 2] * 3)
         self.kf = kf
         self.t = t
         self.last_pose_t = t
 
-    def _thrust_at(self, t: float) -> float:
-        f = self.thrust_n
-        for ts, value in self._thrust_log:
-            if ts <= t:
+    def _segments(self, t0: float, t1: float) -> list[tuple[float, float]]:
+        """(dt, thrust) pieces of [t0, t1] over which the commanded thrust is constant."""
+        out = []
+        f, a = self.thrust_n, t0
+        for ts, value in self._thrust_log:  # in time order
+            if ts <= t0:
                 f = value
+            elif ts < t1:
+                out.append((ts - a, f))
+                f, a = value, ts
             else:
                 break
-        return f
-
-    def _segments(self, t0: float, t1: float):
-        """(dt, thrust) pieces of [t0, t1] over which the commanded thrust is constant."""
-        cuts = [t0] + [ts for ts, _ in self._thrust_log if t0 < ts < t1] + [t1]
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            yield b - a, self._thrust_at(a)
+        out.append((t1 - a, f))
+        return out
 
     def _step(self, p, v, q, w, f: float, dt: float) -> tuple:
         """One constant-thrust step of the nominal state, on plain float tuples (the
         per-tick prediction; numpy's per-call cost would dominate on 3-vectors)."""
         qw, qx, qy, qz = q
-        k = f / self.params.mass
-        a0, a1 = -k * 2 * (qx * qz + qw * qy), -k * 2 * (qy * qz - qw * qx)
-        a2 = self.params.g - k * (1 - 2 * (qx * qx + qy * qy))
-        if self.on_ground and a2 >= 0.0:
-            # Thrust below the weight on the ground: the contact holds the vehicle (normal
-            # force and friction), no fall, no slide; a wrong position is the poses' to fix.
-            v, a0, a1, a2 = (0.0, 0.0, 0.0), 0.0, 0.0, 0.0
-        elif self.on_ground:
-            a0, a1 = 0.0, 0.0  # lifting off: vertical only until it leaves the ground
+        k = f / self._mass
+        k2 = -k * 2
+        a0, a1 = k2 * (qx * qz + qw * qy), k2 * (qy * qz - qw * qx)
+        a2 = self._g - k * (1 - 2 * (qx * qx + qy * qy))
+        if self.on_ground:
+            if a2 >= 0.0:
+                # Thrust below the weight on the ground: the contact holds the vehicle
+                # (normal force and friction), no fall, no slide; a wrong position is the
+                # poses' to fix.
+                v, a0, a1, a2 = (0.0, 0.0, 0.0), 0.0, 0.0, 0.0
+            else:
+                a0, a1 = 0.0, 0.0  # lifting off: vertical only until it leaves the ground
         h = 0.5 * dt * dt
-        p = (p[0] + v[0] * dt + a0 * h, p[1] + v[1] * dt + a1 * h, p[2] + v[2] * dt + a2 * h)
-        v = (v[0] + a0 * dt, v[1] + a1 * dt, v[2] + a2 * dt)
+        p0, p1, p2 = p
+        v0, v1, v2 = v
+        p = (p0 + v0 * dt + a0 * h, p1 + v1 * dt + a1 * h, p2 + v2 * dt + a2 * h)
+        v = (v0 + a0 * dt, v1 + a1 * dt, v2 + a2 * dt)
         # q (x) exp(w dt / 2), renormalised.
-        rx, ry, rz = w[0] * dt, w[1] * dt, w[2] * dt
+        wx, wy, wz = w
+        rx, ry, rz = wx * dt, wy * dt, wz * dt
         ang = math.sqrt(rx * rx + ry * ry + rz * rz)
-        c, sn = (math.cos(ang / 2), math.sin(ang / 2) / ang) if ang > 1e-12 else (1.0, 0.5)
-        dw, dx, dy, dz = c, rx * sn, ry * sn, rz * sn
-        nw = qw * dw - qx * dx - qy * dy - qz * dz
-        nx = qw * dx + qx * dw + qy * dz - qz * dy
-        ny = qw * dy - qx * dz + qy * dw + qz * dx
-        nz = qw * dz + qx * dy - qy * dx + qz * dw
+        if ang > 1e-12:
+            c, sn = math.cos(ang / 2), math.sin(ang / 2) / ang
+        else:
+            c, sn = 1.0, 0.5
+        dx, dy, dz = rx * sn, ry * sn, rz * sn
+        nw = qw * c - qx * dx - qy * dy - qz * dz
+        nx = qw * dx + qx * c + qy * dz - qz * dy
+        ny = qw * dy - qx * dz + qy * c + qz * dx
+        nz = qw * dz + qx * dy - qy * dx + qz * c
         n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
         return p, v, (nw / n, nx / n, ny / n, nz / n)
 
     def _predict_to(self, t: float) -> None:
         """Advance the filter (nominal and covariance) to time t."""
-        kf, pz = self.kf, self.params
-        qa, qw = pz.accel_noise ** 2, pz.rate_noise ** 2
-        for dt, f in self._segments(self.t, t):
-            if dt <= 0:
-                continue
-            R = quat_to_matrix(kf.q)
-            p, v, q_new = self._step(tuple(kf.p.tolist()), tuple(kf.v.tolist()),
-                                     tuple(kf.q.tolist()), tuple(kf.w.tolist()), f, dt)
-            kf.p[:], kf.v[:] = p, v
-            F = _I12.copy()
-            F[0:3, 3:6] = _I3 * dt
-            F[3:6, 6:9] = (f / pz.mass) * R @ _HAT_E3 * dt
-            F[6:9, 6:9] -= hat(kf.w) * dt
-            F[6:9, 9:12] = _I3 * dt
-            # White acceleration / rate-change noise integrated over dt (position and
-            # attitude pick up the dt^3/3 terms).
-            d2, d3 = dt * dt / 2, dt ** 3 / 3
-            Q = (qa * d3) * _Q_PP + (qa * d2) * _Q_PV + (qa * dt) * _Q_VV + \
-                (qw * d3) * _Q_AA + (qw * d2) * _Q_AW + (qw * dt) * _Q_WW
-            kf.F, kf.Q = F, Q
-            kf.x[:] = 0.0
-            kf.predict()  # P = F P F^T + Q (the error state stays zero)
-            kf.q = np.array(q_new)
-        self.t = max(self.t, t)
-        while len(self._thrust_log) > 1 and self._thrust_log[1][0] <= self.t:
-            self.thrust_n = self._thrust_log.popleft()[1]
-
-    def _inject(self) -> None:
-        """Move the updated error state into the nominal and reset it."""
         kf = self.kf
-        dx = np.asarray(kf.x).ravel()
-        kf.p += dx[0:3]
-        kf.v += dx[3:6]
-        kf.q = quat_multiply(kf.q, axis_angle_to_quat(dx[6:9]))
-        kf.q /= np.linalg.norm(kf.q)
-        kf.w += dx[9:12]
-        kf.x[:] = 0.0
+        if t > self.t:
+            qa, qw, m = self._qa, self._qw, self._mass
+            FQ, step = kf._FQ_flat, self._step
+            for dt, f in self._segments(self.t, t):
+                if dt <= 0:
+                    continue
+                # F = I + the entries of _F_CELLS, with R = R(q) before the step; white
+                # acceleration / rate-change noise integrated over dt in Q (position and
+                # attitude pick up the dt^3/3 terms).
+                q = kf.q
+                w = kf.w
+                q0, q1, q2, q3 = q
+                w0, w1, w2 = w
+                c = f / m * dt
+                c2 = c * 2
+                xx, yy, zz = q1 * q1, q2 * q2, q3 * q3
+                xy, xz, yz = q1 * q2, q1 * q3, q2 * q3
+                wx, wy, wz = q0 * q1, q0 * q2, q0 * q3
+                d2, d3 = dt * dt / 2, dt ** 3 / 3
+                a3, a2, a1, r3, r2, r1 = qa * d3, qa * d2, qa * dt, qw * d3, qw * d2, qw * dt
+                FQ[_FQ_CELLS] = (
+                    dt, dt, dt,
+                    c2 * (xy - wz), c * (1 - 2 * (xx + zz)), c2 * (yz + wx),
+                    -c * (1 - 2 * (yy + zz)), -c2 * (xy + wz), -c2 * (xz - wy),
+                    w2 * dt, -w1 * dt, -w2 * dt, w0 * dt, w1 * dt, -w0 * dt,
+                    dt, dt, dt,
+                    a3, a3, a3, a1, a1, a1, r3, r3, r3, r1, r1, r1,
+                    a2, a2, a2, a2, a2, a2, r2, r2, r2, r2, r2, r2)
+                kf.p, kf.v, kf.q = step(kf.p, kf.v, q, w, f, dt)
+                kf.predict_covariance()  # P = F P F^T + Q (the error state stays zero)
+        self.t = max(self.t, t)
+        log = self._thrust_log
+        while len(log) > 1 and log[1][0] <= self.t:
+            self.thrust_n = log.popleft()[1]
+
+    def _inject(self, dx: list) -> None:
+        """Move the error-state correction into the nominal (the error state stays zero)."""
+        kf = self.kf
+        p, v, w = kf.p, kf.v, kf.w
+        kf.p = (p[0] + dx[0], p[1] + dx[1], p[2] + dx[2])
+        kf.v = (v[0] + dx[3], v[1] + dx[4], v[2] + dx[5])
+        # q (x) Exp(dtheta), renormalised.
+        x, y, z = dx[6], dx[7], dx[8]
+        angle = math.sqrt(x * x + y * y + z * z)
+        k = math.sin(0.5 * angle) / angle if angle > 1e-8 else 0.5 - angle * angle / 48.0
+        bw, bx, by, bz = math.cos(0.5 * angle), x * k, y * k, z * k
+        aw, ax, ay, az = kf.q
+        nw = aw * bw - ax * bx - ay * by - az * bz
+        nx = aw * bx + ax * bw + ay * bz - az * by
+        ny = aw * by - ax * bz + ay * bw + az * bx
+        nz = aw * bz + ax * by - ay * bx + az * bw
+        n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        kf.q = (nw / n, nx / n, ny / n, nz / n)
+        kf.w = (w[0] + dx[9], w[1] + dx[10], w[2] + dx[11])

@@ -1,0 +1,280 @@
+"""The estimator's in-place EKF steps against filterpy's own ExtendedKalmanFilter: the
+update (Cholesky solve, H as an index, Joseph form) and the gate computed from it, the
+covariance prediction with F and Q written entry by entry, and a whole hostile stream
+through the estimator with both kinds of filter. Each comparison is also shown to fail
+on a perturbed input, so it is not one that passes whatever the numbers."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from filterpy.kalman import ExtendedKalmanFilter
+
+from companion.flight.estimator import (_EKF, _H_POSE, _H_RATE, Estimator, EstimatorParams,
+                                        PoseVerdict)
+from companion.flight.values import MocapPose
+from fields.rotation import axis_angle_to_quat, hat, quat_multiply, quat_to_matrix
+
+RTOL = 1e-9
+
+
+def close(a, b, rtol=RTOL) -> bool:
+    """Equal to rtol of the larger array's magnitude (entries of P span decades)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return a.shape == b.shape and float(np.abs(a - b).max()) <= rtol * float(np.abs(b).max())
+
+
+def random_covariance(rng) -> np.ndarray:
+    """SPD, with the filter's scales: mm-level position, 0.1-1 m/s velocity, mrad to
+    0.1 rad attitude, 0.01-1 rad/s rates, correlated."""
+    scale = np.concatenate([10.0 ** rng.uniform(-3.5, -1.5, 3), 10.0 ** rng.uniform(-2, 0, 3),
+                            10.0 ** rng.uniform(-3, -1, 3), 10.0 ** rng.uniform(-2, 0, 3)])
+    A = rng.normal(size=(12, 12))
+    C = A @ A.T / 12 + 0.05 * np.eye(12)
+    d = np.sqrt(np.diag(C))
+    return (C / np.outer(d, d)) * np.outer(scale, scale)
+
+
+def filterpy_update(P, z, H, R):
+    ref = ExtendedKalmanFilter(dim_x=12, dim_z=len(z))
+    ref.P = P.copy()
+    ref.update(z[:, None], lambda x: H, lambda x: H @ x, R=R)
+    return ref
+
+
+def innovation(rng, P, H, R, d2_target=None):
+    """An innovation drawn from S, or scaled to a given Mahalanobis distance."""
+    S = H @ P @ H.T + R
+    z = np.linalg.cholesky(S) @ rng.normal(size=len(S))
+    if d2_target is not None:
+        z *= math.sqrt(d2_target / float(z @ np.linalg.solve(S, z)))
+    return z
+
+
+@pytest.mark.parametrize("kind", ["pose", "rate"])
+def test_update_is_filterpys_update(kind):
+    rng = np.random.default_rng(7 if kind == "pose" else 8)
+    est = Estimator()
+    m, H = (est._pose, _H_POSE) if kind == "pose" else (est._rate, _H_RATE)
+    np.testing.assert_array_equal(m.H, H)
+    gate = est.params.gate_chi2 if kind == "pose" else None
+    for _ in range(300):
+        P = random_covariance(rng)
+        z = innovation(rng, P, H, m.R)
+        kf = _EKF(m.R.copy())
+        kf.P = P.copy()
+        d2, dx = kf.update_selected(z, m, gate)
+        ref = filterpy_update(P, z, H, m.R)
+        assert dx is not None
+        assert close(dx, ref.x.ravel()) and close(kf.P, ref.P)
+        assert close(kf.K, ref.K) and close(kf.S, ref.S)
+        if gate is not None:
+            assert d2 == pytest.approx(float(z @ np.linalg.solve(ref.S, z)), rel=1e-12)
+        # The check can fail: filterpy with R off by one part in a million differs.
+        off = filterpy_update(P, z, H, m.R * (1 + 1e-6))
+        assert not (close(dx, off.x.ravel()) and close(kf.P, off.P))
+
+
+def test_gate_verdict_is_the_general_solves_and_a_gated_pose_changes_nothing():
+    rng = np.random.default_rng(11)
+    est = Estimator()
+    m, gate = est._pose, est.params.gate_chi2
+    fused = gated = 0
+    for k in range(400):
+        P = random_covariance(rng)
+        target = gate * (1 + rng.uniform(-1e-6, 1e-6)) if k % 2 else gate * rng.uniform(0.2, 5)
+        z = innovation(rng, P, H=_H_POSE, R=m.R, d2_target=target)
+        S = _H_POSE @ P @ _H_POSE.T + m.R
+        d2_ref = float(z @ np.linalg.solve(S, z))
+        kf = _EKF(m.R.copy())
+        kf.P = P.copy()
+        d2, dx = kf.update_selected(z, m, gate)
+        assert d2 == pytest.approx(d2_ref, rel=1e-12)
+        assert (dx is None) == (d2_ref > gate)
+        if dx is None:
+            gated += 1
+            np.testing.assert_array_equal(kf.P, P)
+        else:
+            fused += 1
+    assert fused > 100 and gated > 100
+
+
+def textbook_F_Q(params, q, w, f, dt):
+    """F and Q as written out in the model (block by block, numpy products)."""
+    I3 = np.eye(3)
+    F = np.eye(12)
+    F[0:3, 3:6] = I3 * dt
+    F[3:6, 6:9] = (f / params.mass) * quat_to_matrix(q) @ hat([0.0, 0.0, 1.0]) * dt
+    F[6:9, 6:9] -= hat(w) * dt
+    F[6:9, 9:12] = I3 * dt
+    qa, qw = params.accel_noise ** 2, params.rate_noise ** 2
+    d2, d3 = dt * dt / 2, dt ** 3 / 3
+    blk = np.array([[d3, d2], [d2, dt]])
+    Q = np.zeros((12, 12))
+    Q[0:6, 0:6] = qa * np.kron(blk, I3)
+    Q[6:12, 6:12] = qw * np.kron(blk, I3)
+    return F, Q
+
+
+def test_predict_is_filterpys_predict_with_the_models_F_and_Q():
+    rng = np.random.default_rng(5)
+    params = EstimatorParams()
+    for _ in range(300):
+        est = Estimator(params)
+        est.add_pose(MocapPose(0.0, (0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0), 1))
+        kf = est.kf
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        kf.q, kf.w = tuple(q), tuple(rng.normal(0.0, 2.0, 3))
+        kf.v = tuple(rng.normal(0.0, 1.0, 3))
+        P0 = random_covariance(rng)
+        kf.P = P0.copy()
+        f, dt = rng.uniform(0.0, 20.0), rng.uniform(1e-4, 0.05)
+        est.set_thrust(0.0, f)
+        est._predict_to(dt)
+        F, Q = textbook_F_Q(params, q, np.array(kf.w), f, dt)
+        assert close(kf.F, F) and close(kf.Q, Q)
+        ref = ExtendedKalmanFilter(dim_x=12, dim_z=6)
+        ref.P, ref.F, ref.Q = P0.copy(), F, Q
+        ref.predict()
+        assert close(kf.P, ref.P)
+        # The check can fail: a Q off by one part in a million.
+        ref.P, ref.Q = P0.copy(), Q * (1 + 1e-6)
+        ref.predict()
+        assert not close(kf.P, ref.P)
+
+
+class FilterpyEKF(_EKF):
+    """The estimator's filter with filterpy's own predict and update (general inverse,
+    products with H), and the gate from a general solve."""
+
+    def predict_covariance(self) -> None:
+        self.predict()
+
+    def update_selected(self, z, m, gate=None):
+        d2 = None
+        if gate is not None:
+            d2 = float(z @ np.linalg.solve(m.H @ self.P @ m.H.T + m.R, z))
+            if d2 > gate:
+                return d2, None
+        self.update(z[:, None], lambda x: m.H, lambda x: m.H @ x, R=m.R)
+        dx = self.x.ravel().tolist()
+        self.x = np.zeros((12, 1))
+        return d2, dx
+
+
+class FilterpyEstimator(Estimator):
+    _filter = FilterpyEKF
+
+
+def hostile_stream(seed: int = 3):
+    """A flight's inputs in arrival order: on the ground, take-off, turning flight with
+    noise, rates and changing thrust; glitches, a re-calibrated mocap frame, duplicates,
+    late, invalid and untracked poses, a dropout; then landing."""
+    rng = np.random.default_rng(seed)
+    events, seq, shift = [], 0, np.zeros(3)
+    latency = 0.008
+    for k in range(1600):  # 8 s of 200 Hz ticks
+        t = k * 0.005
+        ground = t < 0.5 or t > 7.5
+        events.append(("set_on_ground", (ground,)))
+        f = 0.0 if t < 0.3 else 0.8 * 9.80665 * (1 + 0.2 * math.sin(3 * t)) + rng.normal(0, 0.1)
+        events.append(("estimate", (t,)))
+        events.append(("set_thrust", (t, f)))
+        if k % 2 == 0:  # rates at 100 Hz, as they come
+            events.append(("add_rates", (t, tuple(np.array([0.3 * math.sin(t), 0.2 * math.cos(2 * t),
+                                                             0.5]) + rng.normal(0, 0.02, 3)))))
+        if k % 2 == 1 and 4.2 < t < 4.5:
+            events.append(("estimate", (t,)))  # asked twice (a control tick after an IMU sample)
+        if k % 5 in (0, 2) and not 5.5 < t < 5.9:  # poses at 80 Hz but for a dropout
+            seq += 1
+            tp = t - latency
+            if abs(tp - 3.0) < 1e-9:
+                shift = np.array([0.3, 0.0, 0.0])  # the mocap frame moved: reset
+            p = np.array([math.sin(0.5 * tp), 0.5 * math.cos(0.3 * tp), -1.0 + 0.1 * tp]) + shift
+            p = p + rng.normal(0, 0.001, 3)
+            q = quat_multiply(axis_angle_to_quat([0.1 * math.sin(tp), 0.05, 0.5 * tp]),
+                              axis_angle_to_quat(rng.normal(0, 0.005, 3)))
+            if seq % 37 == 0:
+                p = p + [0.5, 0.0, 0.0]  # a glitch: an outlier
+            pose = MocapPose(tp, tuple(p), tuple(q), seq, seq % 53 != 0, 0.0, t)
+            if seq % 41 == 0:
+                pose = MocapPose(tp, (math.nan, 0.0, 0.0), tuple(q), seq)
+            events.append(("add_pose", (pose,)))
+            if seq % 29 == 0:
+                events.append(("add_pose", (pose,)))  # duplicate
+            if seq % 31 == 0:
+                events.append(("add_pose", (MocapPose(tp - 0.02, tuple(p), tuple(q), seq + 1000),)))
+    return events
+
+
+def replay(est: Estimator, events) -> list:
+    out = []
+    for name, args in events:
+        r = getattr(est, name)(*args)
+        if name == "estimate":
+            out.append((r.position + r.velocity + r.q + r.body_rates + (r.position_sigma, r.age),
+                        r.health))
+        elif name in ("add_pose", "add_rates"):
+            out.append(r)
+    return out
+
+
+def same_outputs(a: list, b: list) -> bool:
+    for x, y in zip(a, b, strict=True):
+        if isinstance(x, tuple):
+            if x[1] != y[1] or not np.allclose(x[0], y[0], rtol=RTOL, atol=RTOL):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+def test_a_hostile_stream_gives_what_filterpys_own_steps_give():
+    events = hostile_stream()
+    fast, ref = Estimator(), FilterpyEstimator()
+    a, b = replay(fast, events), replay(ref, events)
+    c = fast.counts
+    assert c["fused"] > 400 and c["rates"] > 700
+    for k in ("outlier", "reset", "duplicate", "out_of_order", "invalid", "not_tracked"):
+        assert c[k] > 0, k
+    assert c == ref.counts
+    assert same_outputs(a, b)
+    assert close(fast.kf.P, ref.kf.P)
+    # The check can fail: the same stream with a mocap noise off by one part in a million.
+    off = FilterpyEstimator(EstimatorParams(sigma_position=0.002 * (1 + 1e-6)))
+    assert not same_outputs(a, replay(off, events))
+
+
+def test_a_repeated_estimate_is_the_same_and_any_input_renews_it():
+    est = Estimator()
+    est.add_pose(MocapPose(0.0, (0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0), 1))
+    est.set_thrust(0.0, 9.0)
+    e1 = est.estimate(0.02)
+    assert est.estimate(0.02) is e1
+    est.set_thrust(0.01, 5.0)  # a command inside the predicted span changes the estimate
+    e2 = est.estimate(0.02)
+    assert e2 is not e1 and e2.velocity[2] > e1.velocity[2]
+    est.set_on_ground(True)
+    assert est.estimate(0.02).velocity == (0.0, 0.0, 0.0)
+    assert est.add_rates(0.015, (0.0, 0.0, 1.0))
+    assert est.estimate(0.02).body_rates == (0.0, 0.0, 1.0)
+    assert est.add_pose(MocapPose(0.018, (0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0), 2)) == \
+        PoseVerdict.FUSED
+    assert est.estimate(0.02).age == pytest.approx(0.002)
+
+
+@pytest.mark.parametrize("kind", ["pose", "rate"])
+def test_the_covariance_update_is_josephs_for_any_gain(kind):
+    """Joseph's form stays a covariance whatever the gain's rounding; the short form
+    ``(I - K H) P`` agrees with it only at the optimal gain."""
+    rng = np.random.default_rng(13)
+    est = Estimator()
+    m = est._pose if kind == "pose" else est._rate
+    for _ in range(200):
+        P = random_covariance(rng)
+        K = rng.normal(size=(12, len(m.R))) * rng.uniform(0.01, 1.0)
+        I_KH = np.eye(12) - K @ m.H
+        assert close(m.joseph(P, K), I_KH @ P @ I_KH.T + K @ m.R @ K.T)
+        assert not close(m.joseph(P, K), I_KH @ P)
