@@ -33,7 +33,8 @@ from fields.graph import Graph
 from fields.rotation import euler_to_quat_parts
 from fields.taylor import compile_jets
 
-__all__ = ["endogenous", "endogenous_point", "FlatState", "YawMode", "velocity_yaw", "G0"]
+__all__ = ["endogenous", "endogenous_point", "endogenous_attitude", "FlatState", "YawMode",
+           "velocity_yaw", "velocity_yaw_point", "G0"]
 
 G0 = 9.80665  # standard gravity, m/s^2
 
@@ -97,6 +98,19 @@ def velocity_yaw(derivs, fallback: float = 0.0, min_speed: float = 0.2) -> tuple
     psi_dd = ((vx * jy - vy * jx) * hs - cross * 2.0 * (vx * ax + vy * ay)) / (hs * hs)
     psi = np.where(ok, np.arctan2(vy, vx), fallback)
     return (psi, np.where(ok, psi_d, 0.0), np.where(ok, psi_dd, 0.0))
+
+
+def velocity_yaw_point(flow, fallback: float = 0.0, min_speed: float = 0.2) -> tuple:
+    """:func:`velocity_yaw` at one point, on plain floats (the per-tick form): flow the
+    flat tuple of :meth:`fields.Field.evaluator` (v, a, jerk, ...); the same formulas,
+    the same values."""
+    vx, vy, _, ax, ay, _, jx, jy = flow[0:8]
+    h = vx * vx + vy * vy
+    if not h >= min_speed * min_speed:
+        return (float(fallback), 0.0, 0.0)
+    cross = vx * ay - vy * ax
+    return (math.atan2(vy, vx), cross / h,
+            ((vx * jy - vy * jx) * h - cross * 2.0 * (vx * ax + vy * ay)) / (h * h))
 
 
 @functools.lru_cache(maxsize=2)
@@ -189,6 +203,44 @@ def endogenous_point(flow: tuple, yaw: tuple, mass: float, inertia, g: float = G
     more than the arithmetic."""
     d = (flow[0:3], flow[3:6], flow[6:9], flow[9:12])
     return _transform(d, yaw, mass, _inertia(inertia), g, math)
+
+
+_scalar_jets = None  # _rotation_jets("scalar"), fetched on first use
+
+
+def endogenous_attitude(flow: tuple, yaw: tuple, mass: float, g: float = G0) -> tuple:
+    """The per-tick reference's part of :func:`endogenous_point`: ``(quaternion,
+    body_rates, body_accel, thrust)``, the same values to the bit, without the torque,
+    the Euler angles and the matrix (no inertia needed) and without the general form's
+    argument handling -- a control tick wants only these.
+
+    flow: the flat 12-tuple of :meth:`fields.Field.evaluator` (v, a, jerk, snap);
+    yaw: (psi, psi', psi'')."""
+    global _scalar_jets
+    jets = _scalar_jets
+    if jets is None:
+        jets = _scalar_jets = _rotation_jets("scalar")
+    psi, psi_d, psi_dd = yaw
+    # As _transform: series of b1, b2, b3 (value, d/dt, (d2/dt2)/2 each), then |t|.
+    (x0, x1, x2, y0, y1, y2, z0, z1, z2, u0, u1, u2, v0, v1, v2, w0, w1, w2,
+     p0, p1, p2, q0, q1, q2, r0, r1, r2, n0, _, _) = jets(
+        -flow[3], -flow[6], -0.5 * flow[9], -flow[4], -flow[7], -0.5 * flow[10],
+        g - flow[5], -flow[8], -0.5 * flow[11], psi, psi_d, 0.5 * psi_dd)
+    w = (p0 * u1 + q0 * v1 + r0 * w1, x0 * p1 + y0 * q1 + z0 * r1, u0 * x1 + v0 * y1 + w0 * z1)
+    wd = ((p0 * u2 + q0 * v2 + r0 * w2) - (u0 * p2 + v0 * q2 + w0 * r2),
+          (x0 * p2 + y0 * q2 + z0 * r2) - (p0 * x2 + q0 * y2 + r0 * z2),
+          (u0 * x2 + v0 * y2 + w0 * z2) - (x0 * u2 + y0 * v2 + z0 * w2))
+    # Z-Y-X angles of R = [b1 b2 b3], then q = qz(psi) qy(theta) qx(phi)
+    # (fields.rotation.euler_to_quat_parts).
+    h = 0.5 * math.atan2(w0, r0)
+    cr, sr = math.cos(h), math.sin(h)
+    h = 0.5 * math.atan2(-z0, math.sqrt(w0 * w0 + r0 * r0))
+    cp, sp = math.cos(h), math.sin(h)
+    h = 0.5 * math.atan2(y0, x0)
+    cy, sy = math.cos(h), math.sin(h)
+    yp, ys, cs, sc = cy * cp, sy * sp, cy * sp, sy * cp  # each product once
+    q = (yp * cr + ys * sr, yp * sr - ys * cr, cs * cr + sc * sr, sc * cr - cs * sr)
+    return q, w, wd, mass * n0
 
 
 def endogenous(derivs, yaw=(0.0, 0.0, 0.0), mass=None, inertia=None, g: float = G0):

@@ -5,6 +5,8 @@ companion (radial and altitude RMS <= 1 cm on the paper's limit cycle at 1.4 m/s
 1 mm mocap noise at 120 Hz, 5 ms latency, 30 ms motor lag); measured about 3 mm.
 """
 
+import math
+
 import numpy as np
 import pytest
 
@@ -73,9 +75,15 @@ def test_entry_hand_over_is_smooth(flights):
 
 
 def test_hover_thrust_converges_from_a_prior_30_percent_off():
-    true_hover = 0.37
-    frame = AirframeConfig(motor_thrust_max=0.8 * 9.80665 / (4 * true_hover))
+    fraction = 0.37  # of the motors' full thrust that holds the weight
+    frame = AirframeConfig(motor_thrust_max=0.8 * 9.80665 / (4 * fraction))
     plant = Vehicle(airframe=frame, position=(0.0, 0.0, 0.0))
+    # The normalized thrust that hovers is what the autopilot turns into that fraction:
+    # its thrust model (THR_MDL_FAC, not the motors' true curve) inverted to the command
+    # that gives the fraction through the true curve.
+    k, k_ap = frame.thrust_curve, plant.params["THR_MDL_FAC"]
+    c = (-(1 - k) + math.sqrt((1 - k) ** 2 + 4 * k * fraction)) / (2 * k)
+    true_hover = (1 - k_ap) * c + k_ap * c * c
     cfg = config_from_dict({"vehicle": {"hover_thrust": 0.5}, "flight": {"auto_follow": True}})
     sim = LockstepSim(cfg, None, plant=plant)
     r = sim.run(20.0)

@@ -542,7 +542,7 @@ class MavlinkLink:
     def _on_attitude(self, msg, t: float) -> None:
         rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         if self._vector_ok(rates):
-            self._update(t, body_rates=rates)
+            self._update(t, body_rates=rates, rates_t=t)
 
     def _on_attitude_quaternion(self, msg, t: float) -> None:
         q = (msg.q1, msg.q2, msg.q3, msg.q4)

@@ -35,11 +35,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
-from companion.flight.values import Estimate, Reference, Setpoint, SetpointForm
+from companion.flight.values import Estimate, Reference, Setpoint, SetpointForm, quick_init
 from fields.flatness import G0
-from fields.rotation import euler_to_quat_parts
 
 __all__ = ["Gains", "VehicleModel", "ThrustModel", "SE3Controller", "ControlOutput",
            "attitude_from_thrust_vector", "FEEDFORWARD"]
@@ -85,6 +82,7 @@ class ThrustModel:
         return weight * (r if self.curve == "linear" else r * r)
 
 
+@quick_init
 @dataclass(frozen=True)
 class ControlOutput:
     setpoint: Setpoint
@@ -93,27 +91,7 @@ class ControlOutput:
 
 
 _Z3 = (0.0, 0.0, 0.0)
-
-
-def _rows(q) -> tuple:
-    """Rows of R (body-to-NED) from [w, x, y, z], plain floats (fields.rotation's
-    formula; checked against it in the tests)."""
-    w, x, y, z = q
-    return ((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
-            (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
-            (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)))
-
-
-def _col(R, i: int) -> tuple:
-    return (R[0][i], R[1][i], R[2][i])
-
-
-def _dot(a, b) -> float:
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _cross(a, b) -> tuple:
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+_RATES = SetpointForm.RATES  # an enum member's lookup costs more than a global's
 
 
 def attitude_from_thrust_vector(F, yaw: float) -> tuple:
@@ -132,7 +110,9 @@ class SE3Controller:
     """Pure controller: ``update(estimate, reference, hover, dt) -> ControlOutput``.
     Holds only the position integral.
 
-    feedforward: one of FEEDFORWARD; True and False stand for ``full`` and ``none``."""
+    feedforward: one of FEEDFORWARD; True and False stand for ``full`` and ``none``.
+    gains, vehicle and thrust are fixed at construction (their derived constants are
+    computed here once); lead and form may be changed between updates."""
 
     def __init__(self, gains: Gains, vehicle: VehicleModel, thrust: ThrustModel,
                  form: SetpointForm = SetpointForm.ATTITUDE, feedforward: bool | str = "full",
@@ -149,149 +129,242 @@ class SE3Controller:
         self._ff_accel = feedforward != "none"
         self._ff_full = feedforward == "full"
         self.lead = lead  # s
-        self._kx = np.array(gains.kx)
-        self._kv = np.array(gains.kv)
-        self._ki = np.array(gains.ki)
-        self._kr = np.array(gains.kr)
-        self._rate_max = np.array(vehicle.max_rate)
-        self._kx3, self._kv3, self._kr3 = (tuple(float(x) for x in k) for k in
-                                           (gains.kx, gains.kv, gains.kr))
+        self._kx3, self._kv3, self._ki3, self._kr3 = (tuple(float(x) for x in k) for k in
+                                                      (gains.kx, gains.kv, gains.ki, gains.kr))
+        self._integrate = any(k != 0.0 for k in self._ki3)
         self._rate_max3 = tuple(float(x) for x in vehicle.max_rate)
-        self.integral = np.zeros(3)
+        self._tan_tilt = math.tan(vehicle.max_tilt)
+        self._linear = thrust.curve == "linear"
+        # (yaw, cos, sin, cos/2, sin/2) of the last reference yaw: constant along a field
+        # with fixed yaw, so its trigonometry is not redone every tick.
+        self._yaw_trig = (math.nan,) * 5
+        self.integral = _Z3  # position integral (m s), NED
         self._f_prev = vehicle.mass * vehicle.g  # N, last collective thrust commanded
 
     def reset(self) -> None:
-        self.integral[:] = 0.0
+        self.integral = _Z3
         self._f_prev = self.vehicle.mass * self.vehicle.g
 
     def update(self, est: Estimate, ref: Reference, hover: float, dt: float,
                drag: float = 0.0) -> ControlOutput:
         """drag: rotor-drag coefficient (1/s, body x-y; companion.flight.drag), compensated at
-        the reference velocity.
+        the reference velocity."""
+        sp, F0, F1, F2, n_F = self._control(est, ref, hover, dt, drag)
+        m, g = self.vehicle.mass, self.vehicle.g
+        return ControlOutput(sp, (-F0 / m, -F1 / m, g - F2 / m),
+                             math.acos(min(1.0, F2 / max(n_F, 1e-9))))
 
-        Written on plain floats: this runs every tick, and numpy's per-call overhead on
-        3-vectors would be most of its cost."""
+    def command(self, est: Estimate, ref: Reference, hover: float, dt: float,
+                drag: float = 0.0) -> Setpoint:
+        """The setpoint of :meth:`update` alone (the control tick's call: the commanded
+        acceleration and tilt are not built)."""
+        return self._control(est, ref, hover, dt, drag)[0]
+
+    def _control(self, est: Estimate, ref: Reference, hover: float, dt: float,
+                 drag: float) -> tuple:
+        """(setpoint, F_x, F_y, F_z, |F|) with F the saturated thrust vector (N, NED).
+
+        Written out on plain float locals, without small function calls or loops: this runs every
+        tick, where numpy's per-call overhead on 3-vectors -- and even Python's call and
+        tuple overheads -- would be most of its cost. R = [b1 b2 b3] is the current
+        attitude (body-to-NED), R_d the desired one, entries ``r<row><col>`` and
+        ``d<row><col>``."""
         v = self.vehicle
         m, g = v.mass, v.g
         weight = m * g
-        kx, kv = self._kx3, self._kv3
+        (kx0, kx1, kx2), (kv0, kv1, kv2) = self._kx3, self._kv3
         P, Pr, V, Vr = est.position, ref.position, est.velocity, ref.velocity
-        ex = (P[0] - Pr[0], P[1] - Pr[1], P[2] - Pr[2])
-        ev = (V[0] - Vr[0], V[1] - Vr[1], V[2] - Vr[2])
-        a_c = [-kx[i] * ex[i] - kv[i] * ev[i] for i in range(3)]
+        ex0, ex1, ex2 = P[0] - Pr[0], P[1] - Pr[1], P[2] - Pr[2]
+        ev0, ev1, ev2 = V[0] - Vr[0], V[1] - Vr[1], V[2] - Vr[2]
+        a0 = -kx0 * ex0 - kv0 * ev0
+        a1 = -kx1 * ex1 - kv1 * ev1
+        a2 = -kx2 * ex2 - kv2 * ev2
+        A, J, S = ref.acceleration, ref.jerk, ref.snap
         if self._ff_accel:
             # Lead by the actuation lag: the thrust vector commanded now is realised
             # about `lead` s later (attitude loop, motor lag), so command the reference
             # acceleration of then, from the jerk and snap the flatness chain provides.
             tau = self.lead if self._ff_full else 0.0
-            A, J, S = ref.acceleration, ref.jerk, ref.snap
             h = 0.5 * tau * tau
-            for i in range(3):
-                a_c[i] += A[i] + tau * J[i] + h * S[i]
-        R = _rows(est.q)
-        b1, b2, b3 = _col(R, 0), _col(R, 1), _col(R, 2)
+            a0 += A[0] + tau * J[0] + h * S[0]
+            a1 += A[1] + tau * J[1] + h * S[1]
+            a2 += A[2] + tau * J[2] + h * S[2]
+        # R from q (fields.rotation.quat_to_matrix's formula), each product once.
+        qw, qx, qy, qz = est.q
+        xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
+        wx, wy, wz = qw * qx, qw * qy, qw * qz
+        r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)
+        r10, r11, r12 = 2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)
+        r20, r21, r22 = 2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)
         if drag > 0.0:
-            c1, c2 = drag * _dot(b1, Vr), drag * _dot(b2, Vr)
-            for i in range(3):
-                a_c[i] += c1 * b1[i] + c2 * b2[i]
-        if self._ki.any():
-            self.integral = np.clip(self.integral + np.array(ex) * dt, -1e3, 1e3)
-            a_i = np.clip(self._ki * self.integral, -self.gains.integral_limit,
-                          self.gains.integral_limit)
-            a_c = [a_c[i] - float(a_i[i]) for i in range(3)]
-        F, saturated = self._saturate((-m * a_c[0], -m * a_c[1], m * (g - a_c[2])), weight, hover)
-        phi, theta, psi = attitude_from_thrust_vector(F, ref.yaw)
-        q_d = euler_to_quat_parts(phi, theta, psi, math)
-        R_d = _rows(q_d)
-        f = _dot(F, b3)  # thrust along the current body axis
-        u = self.thrust.normalized(f, weight, hover)
-        u_sat = min(max(u, self.thrust.min_thrust), self.thrust.max_thrust)
-        saturated |= u_sat != u
-        w_d = (self._rate_feedforward(F, R, R_d, ref, est, drag, saturated)
-               if self._ff_full else (0.0, 0.0, 0.0))
-        self._f_prev = f
-        if self.form is SetpointForm.RATES:
-            # w = R^T R_d w_d - k_R e_R, e_R = vee(R_d^T R - R^T R_d) / 2
-            M = [[sum(R[k][i] * R_d[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
-            e_R = (0.5 * (M[1][2] - M[2][1]), 0.5 * (M[2][0] - M[0][2]), 0.5 * (M[0][1] - M[1][0]))
-            kr = self._kr3
-            w_cmd = tuple(_dot(M[i], w_d) - kr[i] * e_R[i] for i in range(3))
-        else:
-            w_cmd = tuple(w_d)
-        (l0, l1, l2), (c0, c1, c2) = self._rate_max3, w_cmd
-        w_sat = (min(max(c0, -l0), l0), min(max(c1, -l1), l1), min(max(c2, -l2), l2))
-        saturated |= w_sat != w_cmd
-        sp = Setpoint(q=tuple(q_d), body_rates=w_sat, thrust=float(u_sat),
-                      thrust_n=self.thrust.force(u_sat, weight, hover), form=self.form,
-                      saturated=bool(saturated))
-        nF = math.sqrt(_dot(F, F))
-        return ControlOutput(sp, (-F[0] / m, -F[1] / m, g - F[2] / m),
-                             math.acos(min(1.0, F[2] / max(nF, 1e-9))))
-
-    def _rate_feedforward(self, F, R, R_d, ref: Reference, est: Estimate, drag: float,
-                          saturated: bool) -> tuple:
-        """Body rates (desired frame) at which the *commanded* attitude turns.
-
-        The reference's own rates are those of the ideal flat trajectory; the attitude
-        actually commanded also carries the feedback, which turns at a different rate
-        whenever the vehicle is off the reference. Fed the reference rates, an attitude
-        loop that honours rate feed-forward (ArduPilot, or the rate form here) settles
-        with a standing error against the commanded attitude -- measured as a 6-8 cm bias
-        inside the limit cycle. So differentiate the command itself (Lee et al. 2010):
-        ``dF/dt = -m j_c`` with the commanded jerk ``j_c = j_ref + tau s_ref - kx e_v -
-        kv (a - a_ref)``, ``a`` the acceleration of the estimate under the last thrust,
-        plus the reference's own drift where it is re-evaluated at the estimate;
-        the tilt rate of ``n = F/|F|`` is ``n x dn/dt`` and the rotation about ``n`` (yaw)
-        is the reference's."""
-        v = self.vehicle
-        n_F = math.sqrt(_dot(F, F))
-        if n_F < 1e-6:
-            return (0.0, 0.0, 0.0)
-        A, J, S = ref.acceleration, ref.jerk, ref.snap
-        lead = self.lead
-        j_c = [J[i] + lead * S[i] for i in range(3)]
-        b1, b2, b3 = _col(R, 0), _col(R, 1), _col(R, 2)
-        if drag > 0.0:  # the drag compensation turns too
-            c1, c2 = drag * _dot(b1, A), drag * _dot(b2, A)
-            for i in range(3):
-                j_c[i] += c1 * b1[i] + c2 * b2[i]
-        if not saturated:  # a clamped command does not move with its inputs
-            V, Vr = est.velocity, ref.velocity
-            c1, c2, k = drag * _dot(b1, V), drag * _dot(b2, V), self._f_prev / v.mass
-            dp, dv, da = ref.drift if ref.drift is not None else (_Z3, _Z3, _Z3)
-            kx, kv = self._kx3, self._kv3
-            for i in range(3):
-                a_now = (v.g if i == 2 else 0.0) - k * b3[i] - c1 * b1[i] - c2 * b2[i]
-                # d/dt of e_x, e_v and a_ref along the vehicle's actual motion.
-                j_c[i] += (da[i] - kx[i] * (V[i] - Vr[i] - dp[i])
-                           - kv[i] * (a_now - A[i] - dv[i]))
-        n = (F[0] / n_F, F[1] / n_F, F[2] / n_F)
-        Fd = (-v.mass * j_c[0], -v.mass * j_c[1], -v.mass * j_c[2])
-        nFd = _dot(n, Fd)
-        nd = ((Fd[0] - n[0] * nFd) / n_F, (Fd[1] - n[1] * nFd) / n_F, (Fd[2] - n[2] * nFd) / n_F)
-        Rr = _rows(ref.q)
-        wb, wa = ref.body_rates, ref.body_accel
-        wr = (wb[0] + lead * wa[0], wb[1] + lead * wa[1], wb[2] + lead * wa[2])
-        w_ref = (_dot(Rr[0], wr), _dot(Rr[1], wr), _dot(Rr[2], wr))
-        s_n = _dot(w_ref, n)
-        c = _cross(n, nd)
-        w_world = (c[0] + s_n * n[0], c[1] + s_n * n[1], c[2] + s_n * n[2])
-        # R_d^T w_world: columns of R_d dotted with it.
-        r0, r1, r2 = R_d
-        x, y, z = w_world
-        return (r0[0] * x + r1[0] * y + r2[0] * z, r0[1] * x + r1[1] * y + r2[1] * z,
-                r0[2] * x + r1[2] * y + r2[2] * z)
-
-    def _saturate(self, F: np.ndarray, weight: float, hover: float) -> tuple[np.ndarray, bool]:
-        """Clamp F: vertical component into the thrust range first, then the horizontal
-        part to the tilt limit and the thrust ceiling (altitude before position)."""
-        f_max = self.thrust.force(self.thrust.max_thrust, weight, hover)
-        f_min = self.thrust.force(self.thrust.min_thrust, weight, hover)
-        fz = min(max(F[2], f_min), f_max)
-        h = math.hypot(F[0], F[1])
-        h_max = min(fz * math.tan(self.vehicle.max_tilt), math.sqrt(max(f_max ** 2 - fz ** 2, 0.0)))
-        sat = fz != F[2]
+            c1 = drag * (r00 * Vr[0] + r10 * Vr[1] + r20 * Vr[2])  # b1 . v_ref
+            c2 = drag * (r01 * Vr[0] + r11 * Vr[1] + r21 * Vr[2])  # b2 . v_ref
+            a0 += c1 * r00 + c2 * r01
+            a1 += c1 * r10 + c2 * r11
+            a2 += c1 * r20 + c2 * r21
+        if self._integrate:
+            lim = self.gains.integral_limit
+            i0, i1, i2 = self.integral
+            i0, i1, i2 = (min(max(i0 + ex0 * dt, -1e3), 1e3), min(max(i1 + ex1 * dt, -1e3), 1e3),
+                          min(max(i2 + ex2 * dt, -1e3), 1e3))
+            self.integral = (i0, i1, i2)
+            k0, k1, k2 = self._ki3
+            a0 -= min(max(k0 * i0, -lim), lim)
+            a1 -= min(max(k1 * i1, -lim), lim)
+            a2 -= min(max(k2 * i2, -lim), lim)
+        # Thrust vector F = m (g e3 - a_c), clamped: the vertical component into the
+        # thrust range first, then the horizontal part to the tilt limit and the thrust
+        # ceiling (altitude before position).
+        F0, F1, F2 = -m * a0, -m * a1, m * (g - a2)
+        u_min, u_max = self.thrust.min_thrust, self.thrust.max_thrust
+        linear = self._linear
+        r = u_max / hover
+        f_max = weight * (r if linear else r * r)
+        r = u_min / hover
+        f_min = weight * (r if linear else r * r)
+        fz = f_min if f_min > F2 else F2
+        if f_max < fz:
+            fz = f_max
+        h = math.hypot(F0, F1)
+        d = f_max ** 2 - fz ** 2
+        h_max = math.sqrt(0.0 if 0.0 > d else d)
+        d = fz * self._tan_tilt
+        if not h_max < d:
+            h_max = d
+        saturated = fz != F2
         if h > h_max:
             k = h_max / h
-            return (F[0] * k, F[1] * k, fz), True
-        return (F[0], F[1], fz), sat
+            F0, F1 = F0 * k, F1 * k
+            saturated = True
+        F2 = fz
+        # Desired attitude: b3_d along F with the reference yaw, Z-Y-X (q_d from the
+        # Euler angles, as fields.rotation.euler_to_quat_parts).
+        yaw = ref.yaw
+        yt = self._yaw_trig
+        if yaw is not yt[0] and (yaw != yt[0] or yaw == 0.0):  # 0.0 and -0.0: recompute
+            yt = self._yaw_trig = (yaw, math.cos(yaw), math.sin(yaw),
+                                   math.cos(0.5 * yaw), math.sin(0.5 * yaw))
+        _, c, s, cy, sy = yt
+        w1 = c * F0 + s * F1  # Rz(-yaw) F
+        w2 = -s * F0 + c * F1
+        theta = math.atan2(w1, F2)
+        phi = math.atan2(-w2, math.hypot(w1, F2))
+        cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
+        cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
+        yp, ys, cs, sc = cy * cp, sy * sp, cy * sp, sy * cp
+        q_d = (yp * cr + ys * sr, yp * sr - ys * cr, cs * cr + sc * sr, sc * cr - cs * sr)
+        # Collective thrust along the current body axis b3, through the thrust model.
+        f = F0 * r02 + F1 * r12 + F2 * r22
+        r = (0.0 if 0.0 > f else f) / weight
+        u = hover * (r if linear else math.sqrt(r))
+        u_sat = u_min if u_min > u else u
+        if u_max < u_sat:
+            u_sat = u_max
+        saturated |= u_sat != u
+        n_F = math.sqrt(F0 * F0 + F1 * F1 + F2 * F2)
+        form = self.form
+        if self._ff_full or form is _RATES:
+            dw, dx, dy, dz = q_d
+            xx, yy, zz, xy, xz, yz = dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz
+            wx, wy, wz = dw * dx, dw * dy, dw * dz
+            d00, d01, d02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)
+            d10, d11, d12 = 2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)
+            d20, d21, d22 = 2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)
+        if not self._ff_full or n_F < 1e-6:
+            wd0 = wd1 = wd2 = 0.0
+        else:
+            # Body rates (desired frame) at which the *commanded* attitude turns.
+            #
+            # The reference's own rates are those of the ideal flat trajectory; the
+            # attitude actually commanded also carries the feedback, which turns at a
+            # different rate whenever the vehicle is off the reference. Fed the reference
+            # rates, an attitude loop that honours rate feed-forward (ArduPilot, or the
+            # rate form here) settles with a standing error against the commanded
+            # attitude -- measured as a 6-8 cm bias inside the limit cycle. So
+            # differentiate the command itself (Lee et al. 2010): ``dF/dt = -m j_c`` with
+            # the commanded jerk ``j_c = j_ref + tau s_ref - kx e_v - kv (a - a_ref)``,
+            # ``a`` the acceleration of the estimate under the last thrust, plus the
+            # reference's own drift where it is re-evaluated at the estimate; the tilt
+            # rate of ``n = F/|F|`` is ``n x dn/dt`` and the rotation about ``n`` (yaw)
+            # is the reference's.
+            lead = self.lead
+            j0, j1, j2 = J[0] + lead * S[0], J[1] + lead * S[1], J[2] + lead * S[2]
+            if drag > 0.0:  # the drag compensation turns too
+                c1 = drag * (r00 * A[0] + r10 * A[1] + r20 * A[2])
+                c2 = drag * (r01 * A[0] + r11 * A[1] + r21 * A[2])
+                j0 += c1 * r00 + c2 * r01
+                j1 += c1 * r10 + c2 * r11
+                j2 += c1 * r20 + c2 * r21
+            if not saturated:  # a clamped command does not move with its inputs
+                c1 = drag * (r00 * V[0] + r10 * V[1] + r20 * V[2])
+                c2 = drag * (r01 * V[0] + r11 * V[1] + r21 * V[2])
+                k = self._f_prev / m
+                dp, dv, da = ref.drift if ref.drift is not None else (_Z3, _Z3, _Z3)
+                # The estimate's acceleration under the last thrust, then d/dt of e_x,
+                # e_v and a_ref along the vehicle's actual motion.
+                an0 = 0.0 - k * r02 - c1 * r00 - c2 * r01
+                an1 = 0.0 - k * r12 - c1 * r10 - c2 * r11
+                an2 = g - k * r22 - c1 * r20 - c2 * r21
+                j0 += (da[0] - kx0 * (ev0 - dp[0]) - kv0 * (an0 - A[0] - dv[0]))
+                j1 += (da[1] - kx1 * (ev1 - dp[1]) - kv1 * (an1 - A[1] - dv[1]))
+                j2 += (da[2] - kx2 * (ev2 - dp[2]) - kv2 * (an2 - A[2] - dv[2]))
+            n0, n1, n2 = F0 / n_F, F1 / n_F, F2 / n_F
+            Fd0, Fd1, Fd2 = -m * j0, -m * j1, -m * j2
+            nFd = n0 * Fd0 + n1 * Fd1 + n2 * Fd2
+            nd0, nd1, nd2 = (Fd0 - n0 * nFd) / n_F, (Fd1 - n1 * nFd) / n_F, (Fd2 - n2 * nFd) / n_F
+            # The reference's body rates, led like its acceleration, in NED: R_ref w.
+            rw, rx, ry, rz = ref.q
+            xx, yy, zz, xy, xz, yz = rx * rx, ry * ry, rz * rz, rx * ry, rx * rz, ry * rz
+            wx, wy, wz = rw * rx, rw * ry, rw * rz
+            wb, wa = ref.body_rates, ref.body_accel
+            wr0, wr1, wr2 = wb[0] + lead * wa[0], wb[1] + lead * wa[1], wb[2] + lead * wa[2]
+            s_n = (((1.0 - 2.0 * (yy + zz)) * wr0 + 2.0 * (xy - wz) * wr1
+                    + 2.0 * (xz + wy) * wr2) * n0
+                   + (2.0 * (xy + wz) * wr0 + (1.0 - 2.0 * (xx + zz)) * wr1
+                      + 2.0 * (yz - wx) * wr2) * n1
+                   + (2.0 * (xz - wy) * wr0 + 2.0 * (yz + wx) * wr1
+                      + (1.0 - 2.0 * (xx + yy)) * wr2) * n2)
+            # n x dn/dt plus the yaw about n, in NED; then R_d^T of it.
+            x = n1 * nd2 - n2 * nd1 + s_n * n0
+            y = n2 * nd0 - n0 * nd2 + s_n * n1
+            z = n0 * nd1 - n1 * nd0 + s_n * n2
+            wd0 = d00 * x + d10 * y + d20 * z
+            wd1 = d01 * x + d11 * y + d21 * z
+            wd2 = d02 * x + d12 * y + d22 * z
+        self._f_prev = f
+        if form is _RATES:
+            # w = R^T R_d w_d - k_R e_R, e_R = vee(R_d^T R - R^T R_d) / 2; M = R^T R_d
+            # (each entry summed from a zero start: an all-zero one is +0.0).
+            m00 = 0.0 + r00 * d00 + r10 * d10 + r20 * d20
+            m01 = 0.0 + r00 * d01 + r10 * d11 + r20 * d21
+            m02 = 0.0 + r00 * d02 + r10 * d12 + r20 * d22
+            m10 = 0.0 + r01 * d00 + r11 * d10 + r21 * d20
+            m11 = 0.0 + r01 * d01 + r11 * d11 + r21 * d21
+            m12 = 0.0 + r01 * d02 + r11 * d12 + r21 * d22
+            m20 = 0.0 + r02 * d00 + r12 * d10 + r22 * d20
+            m21 = 0.0 + r02 * d01 + r12 * d11 + r22 * d21
+            m22 = 0.0 + r02 * d02 + r12 * d12 + r22 * d22
+            kr0, kr1, kr2 = self._kr3
+            c0 = m00 * wd0 + m01 * wd1 + m02 * wd2 - kr0 * (0.5 * (m12 - m21))
+            c1 = m10 * wd0 + m11 * wd1 + m12 * wd2 - kr1 * (0.5 * (m20 - m02))
+            c2 = m20 * wd0 + m21 * wd1 + m22 * wd2 - kr2 * (0.5 * (m01 - m10))
+        else:
+            c0, c1, c2 = wd0, wd1, wd2
+        # Each rate clamped to +/- its limit (min(max(c, -l), l)); a clamped one is the
+        # limit, another object than the command, so `is not` flags exactly the rates a
+        # comparison of the tuples would (a NaN passes through unflagged in both).
+        l0, l1, l2 = self._rate_max3
+        s0 = -l0 if -l0 > c0 else c0
+        if l0 < s0:
+            s0 = l0
+        s1 = -l1 if -l1 > c1 else c1
+        if l1 < s1:
+            s1 = l1
+        s2 = -l2 if -l2 > c2 else c2
+        if l2 < s2:
+            s2 = l2
+        saturated |= s0 is not c0 or s1 is not c1 or s2 is not c2
+        r = u_sat / hover
+        sp = Setpoint(q_d, (s0, s1, s2), float(u_sat), weight * (r if linear else r * r), form,
+                      bool(saturated))
+        return sp, F0, F1, F2, n_F

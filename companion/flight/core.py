@@ -35,6 +35,11 @@ __all__ = ["FlightCore", "TickOutput"]
 TOUCHDOWN_SPEED = 0.25  # m/s: final descent once the landing trajectory has ended
 LAST_DECIMETRE = 0.1  # m above the ground: ground effect and contact, nothing is learnt
 HOVER_SETTLE = 1.0  # s in hover before entering the field on its own
+# Members as module globals for the tick's path: looking a member up on its enum class
+# costs ~0.1 us each time.
+_CONNECTING, _TAKEOFF, _HOVER = FlightMode.CONNECTING, FlightMode.TAKEOFF, FlightMode.HOVER
+_ENTRY, _FOLLOW, _LAND = FlightMode.ENTRY, FlightMode.FOLLOW, FlightMode.LAND
+_FRESH = Health.FRESH
 
 
 @dataclass
@@ -108,7 +113,7 @@ class FlightCore:
         self.telemetry = tel
         self.estimator.set_on_ground(tel.landed or self.touchdown.t is not None)
         if tel.body_rates is not None:
-            self.estimator.add_rates(tel.t, tel.body_rates)
+            self.estimator.add_rates(tel.rates_t, tel.body_rates)  # once per ATTITUDE
 
     def on_imu(self, t: float, accel_body) -> None:
         """Specific force (m/s^2, FRD) from the autopilot's IMU: feeds the hover-thrust
@@ -150,25 +155,27 @@ class FlightCore:
 
     # -- the tick ----------------------------------------------------------------------
     def tick(self, t: float) -> TickOutput:
-        dt = 0.0 if self.last_t is None else max(t - self.last_t, 0.0)
+        dt = 0.0 if self.last_t is None else t - self.last_t
+        dt = 0.0 if 0.0 > dt else dt  # max(dt, 0.0)
         self.last_t = t
         est = self.estimator.estimate(t)
-        if self.ground_z is None and est.health is Health.FRESH and self.telemetry.landed:
+        tel, sup = self.telemetry, self.supervisor
+        if self.ground_z is None and est.health is _FRESH and tel.landed:
             self.ground_z = est.position[2]
-        actions = self.supervisor.step(t, est, self.telemetry, self.want_flight)
+        actions = sup.step(t, est, tel, self.want_flight)
         self._phase_logic(t, est, actions)
-        mode = self.supervisor.mode
+        mode = sup.mode
         ref = self._reference(t, est, dt)
-        sp = None
-        if self.supervisor.autopilot_landing or mode is FlightMode.CONNECTING:
+        hover, drag = self.hover.value, self.drag.value
+        if sup.autopilot_landing or mode is _CONNECTING:
             sp = None  # the autopilot is in charge: our setpoints would not be trusted
-        elif mode is FlightMode.LAND and self.touchdown.t is not None and self.telemetry.armed:
+        elif mode is _LAND and self.touchdown.t is not None and tel.armed:
             sp = self._spool_down(t, est)
-        elif mode in FLYING and ref is not None and self.telemetry.armed:
-            sp = self.controller.update(est, ref, self.hover.value, dt, self.drag.value).setpoint
+        elif mode in FLYING and ref is not None and tel.armed:
+            sp = self.controller.command(est, ref, hover, dt, drag)
         else:
             sp = self._idle(est)
-        if not self.telemetry.armed:
+        if not tel.armed:
             self.estimator.set_thrust(t, 0.0)
         elif sp is not None:
             self.estimator.set_thrust(t, sp.thrust_n)
@@ -176,24 +183,26 @@ class FlightCore:
             self.estimator.set_thrust(t, self.mass * G0)
         self.last_setpoint = sp
         log = TickLog(t, mode, self.field_version, est, ref, sp,
-                      {"hover_thrust": self.hover.value, "drag": self.drag.value})
+                      {"hover_thrust": hover, "drag": drag})
         # Every transition since the last tick's: a command between ticks changes the
         # mode too, and its transition is reported with the next tick.
-        done, self._reported = self._reported, len(self.supervisor.transitions)
-        return TickOutput(sp, actions, log, self.supervisor.transitions[done:])
+        done, self._reported = self._reported, len(sup.transitions)
+        return TickOutput(sp, actions, log, sup.transitions[done:])
 
     # -- phases ------------------------------------------------------------------------
     def _phase_logic(self, t: float, est: Estimate, actions: list) -> None:
         sup = self.supervisor
         mode = sup.mode
-        if mode is FlightMode.TAKEOFF and self.trajectory is not None and t >= self.trajectory.t_end:
-            sup.go(t, FlightMode.HOVER, "take-off complete")
-        elif mode is FlightMode.HOVER and self.want_flight and self.field is not None and (
+        if mode is _FOLLOW and mode is self._phase:
+            return  # following: no phase logic, no phase change (the common tick)
+        if mode is _TAKEOFF and self.trajectory is not None and t >= self.trajectory.t_end:
+            sup.go(t, _HOVER, "take-off complete")
+        elif mode is _HOVER and self.want_flight and self.field is not None and (
                 t - sup.since >= HOVER_SETTLE and self.cfg.flight.auto_follow):
-            sup.go(t, FlightMode.ENTRY, "hover settled: entering the field")
-        elif mode is FlightMode.ENTRY and self.trajectory is not None and t >= self.trajectory.t_end:
-            sup.go(t, FlightMode.FOLLOW, "on the field")
-        elif mode is FlightMode.LAND and not sup.autopilot_landing and self.trajectory is not None:
+            sup.go(t, _ENTRY, "hover settled: entering the field")
+        elif mode is _ENTRY and self.trajectory is not None and t >= self.trajectory.t_end:
+            sup.go(t, _FOLLOW, "on the field")
+        elif mode is _LAND and not sup.autopilot_landing and self.trajectory is not None:
             self._land_end(t, est, actions)
         mode = sup.mode
         if mode is self._phase:
@@ -255,18 +264,19 @@ class FlightCore:
         if self.supervisor.autopilot_landing:
             return None  # the autopilot flies its own: no reference of ours to log
         m, J = self.mass, self.inertia
-        if mode in (FlightMode.TAKEOFF, FlightMode.ENTRY) and self.trajectory is not None:
-            return trajectory_reference(self.trajectory, t, m, J, G0)
-        if mode is FlightMode.LAND and self.trajectory is not None:
-            return self._land_reference(t, est)
-        if mode is FlightMode.FOLLOW and self.guidance is not None:
-            ref = self._follow_reference(t, est, dt)
+        if mode is _FOLLOW and self.guidance is not None:
+            ref = (self.guidance.reference(est, dt) if self._blend is None
+                   else self._follow_reference(t, est, dt))
             if ref is None:
                 self.supervisor.go(t, FlightMode.HOLD, "field undefined at the vehicle: hold",
                                    failsafe=True)
                 self._phase_logic(t, est, [])
                 return hold_reference(self.hold_point, self.hold_yaw, m, J, G0)
             return ref
+        if (mode is _TAKEOFF or mode is _ENTRY) and self.trajectory is not None:
+            return trajectory_reference(self.trajectory, t, m, J, G0)
+        if mode is _LAND and self.trajectory is not None:
+            return self._land_reference(t, est)
         if mode in (FlightMode.HOVER, FlightMode.HOLD, FlightMode.YIELDED) and self.hold_point is not None:
             return hold_reference(self.hold_point, self.hold_yaw, m, J, G0)
         if mode in FLYING:

@@ -21,7 +21,7 @@ import numpy as np
 from companion.flight.trajectory import Polynomial
 from companion.flight.values import Estimate, Reference
 from fields.field import Field
-from fields.flatness import YawMode, endogenous_point, velocity_yaw
+from fields.flatness import YawMode, endogenous_attitude, velocity_yaw_point
 
 __all__ = ["FieldGuidance", "reference_from_flat", "hold_reference", "trajectory_reference",
            "blend_references"]
@@ -32,8 +32,10 @@ _DRIFT_STEP = 1e-3  # s: small against the field's time scales, large against ro
 
 def reference_from_flat(position, flow: tuple, yaw: tuple, mass: float, inertia, g: float,
                         drift: tuple | None = None) -> Reference:
-    """Reference from a position, the 12-tuple (v, a, jerk, snap) and (psi, psi', psi'')."""
-    _, q, _, w, wd, thrust, _ = endogenous_point(flow, yaw, mass, inertia, g)
+    """Reference from a position, the 12-tuple (v, a, jerk, snap) and (psi, psi', psi'').
+    The inertia is not needed for it (a reference carries no torque): kept in the
+    signature for its callers."""
+    q, w, wd, thrust = endogenous_attitude(flow, yaw, mass, g)
     return Reference(tuple(position), flow[0:3], flow[3:6], flow[6:9], flow[9:12],
                      yaw[0], yaw[1], yaw[2], q, w, wd, thrust, drift)
 
@@ -109,22 +111,27 @@ class FieldGuidance:
                  virtual: bool = False, leash: float = 0.3) -> None:
         self.field = field
         self.flow = field.evaluator(4)
+        # The drift's second evaluation needs velocity and acceleration only: the
+        # order-2 code computes them as the order-4 code does (its first two passes),
+        # at a third of the cost.
+        self._flow2 = field.evaluator(2)
         self.yaw = yaw
+        self._fixed_yaw = (yaw.psi, 0.0, 0.0) if yaw.kind == "fixed" else None
         self.mass, self.inertia, self.g = mass, inertia, g
         self.virtual = virtual
         self.leash = leash
-        self.point: np.ndarray | None = None  # the virtual reference point
+        self.point: tuple | None = None  # the virtual reference point (NED, m)
         self.held_yaw = yaw.psi
 
     def start(self, est: Estimate, heading: float) -> None:
-        self.point = np.array(est.position, dtype=float)
+        self.point = tuple(float(x) for x in est.position)
         self.held_yaw = heading
 
     def reference(self, est: Estimate, dt: float) -> Reference | None:
         """None where the field is undefined (NaN) at the evaluation point."""
         if self.virtual:
             if self.point is None:
-                self.point = np.array(est.position, dtype=float)
+                self.point = tuple(float(x) for x in est.position)
             p = self.point
         else:
             p = est.position
@@ -132,40 +139,46 @@ class FieldGuidance:
         flow = self.flow(*p)
         if not _finite(flow):
             return None
-        yaw = self._yaw(flow)
+        yaw = self._fixed_yaw or self._yaw(flow)
         if self.virtual:
             ref = reference_from_flat(p, flow, yaw, self.mass, self.inertia, self.g)
             self._advance(flow, est, dt)
             return ref
-        return reference_from_flat(p, flow, yaw, self.mass, self.inertia, self.g,
-                                   self._drift(p, flow, est.velocity))
+        # reference_from_flat, written out: this is the following tick's path.
+        q, w, wd, thrust = endogenous_attitude(flow, yaw, self.mass, self.g)
+        return Reference(p, flow[0:3], flow[3:6], flow[6:9], flow[9:12], yaw[0], yaw[1],
+                         yaw[2], q, w, wd, thrust, self._drift(p, flow, est.velocity))
 
     def _drift(self, p, flow: tuple, velocity) -> tuple | None:
         """(e_v, DV e_v, DA e_v): the reference evaluated at the estimate moves with the
         vehicle, so where the vehicle is off the flow (e_v = v - V) its velocity and
         acceleration change at these extra rates; a directional difference over
         _DRIFT_STEP s of that motion gives them (the flow does not carry the Jacobian)."""
-        ev = (velocity[0] - flow[0], velocity[1] - flow[1], velocity[2] - flow[2])
+        e0, e1, e2 = velocity[0] - flow[0], velocity[1] - flow[1], velocity[2] - flow[2]
         h = _DRIFT_STEP
-        f2 = self.flow(p[0] + h * ev[0], p[1] + h * ev[1], p[2] + h * ev[2])
+        f2 = self._flow2(p[0] + h * e0, p[1] + h * e1, p[2] + h * e2)
         if not _finite(f2):
             return None
-        d = [(f2[i] - flow[i]) / h for i in range(6)]
-        return (ev, tuple(d[0:3]), tuple(d[3:6]))
+        return ((e0, e1, e2),
+                ((f2[0] - flow[0]) / h, (f2[1] - flow[1]) / h, (f2[2] - flow[2]) / h),
+                ((f2[3] - flow[3]) / h, (f2[4] - flow[4]) / h, (f2[5] - flow[5]) / h))
 
     def _yaw(self, flow: tuple) -> tuple:
-        if self.yaw.kind == "fixed":
-            return (self.yaw.psi, 0.0, 0.0)
-        d = np.array(flow).reshape(4, 3)
-        psi, psi_d, psi_dd = velocity_yaw(d, self.held_yaw, self.yaw.min_speed)
-        self.held_yaw = float(psi)
-        return (float(psi), float(psi_d), float(psi_dd))
+        if self._fixed_yaw is not None:
+            return self._fixed_yaw
+        yaw = velocity_yaw_point(flow, self.held_yaw, self.yaw.min_speed)
+        self.held_yaw = yaw[0]
+        return yaw
 
     def _advance(self, flow: tuple, est: Estimate, dt: float) -> None:
         """Integrate the virtual point along the field (3rd-order Taylor step from the flow
         derivatives), slowed when it runs ahead of the vehicle by more than the leash."""
-        lag = float(np.linalg.norm(self.point - np.asarray(est.position)))
+        (px, py, pz), (qx, qy, qz) = self.point, est.position
+        dx, dy, dz = px - qx, py - qy, pz - qz
+        lag = math.sqrt(dx * dx + dy * dy + dz * dz)
         k = 1.0 if lag <= self.leash else max(0.0, 2.0 - lag / self.leash)
         h = k * dt
-        v, a, j = np.array(flow[0:3]), np.array(flow[3:6]), np.array(flow[6:9])
-        self.point = self.point + v * h + a * (h * h / 2) + j * (h ** 3 / 6)
+        h2, h3 = h * h / 2, h ** 3 / 6
+        self.point = (px + flow[0] * h + flow[3] * h2 + flow[6] * h3,
+                      py + flow[1] * h + flow[4] * h2 + flow[7] * h3,
+                      pz + flow[2] * h + flow[5] * h2 + flow[8] * h3)

@@ -34,7 +34,10 @@ class HoverThrustEstimator:
 
     @property
     def value(self) -> float:
-        return min(max(1.0 / self.theta, self.bounds[0]), self.bounds[1])
+        v = 1.0 / self.theta
+        lo, hi = self.bounds
+        v = lo if lo > v else v  # min(max(v, lo), hi), read every tick
+        return hi if hi < v else v
 
     def update(self, dt: float, u: float, b3z: float, accel_z: float) -> float:
         """One sample: normalized thrust u applied, tilt cosine b3z, measured NED vertical

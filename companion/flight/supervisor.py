@@ -26,6 +26,11 @@ __all__ = ["Supervisor", "Action", "FLYING"]
 
 FLYING = (FlightMode.TAKEOFF, FlightMode.HOVER, FlightMode.ENTRY, FlightMode.FOLLOW,
           FlightMode.HOLD, FlightMode.LAND)
+# Members as module globals for step(), which runs every control tick: looking a member
+# up on its enum class costs ~0.1 us each time.
+_CONNECTING, _PREFLIGHT, _ARMING = FlightMode.CONNECTING, FlightMode.PREFLIGHT, FlightMode.ARMING
+_HOLD, _LAND = FlightMode.HOLD, FlightMode.LAND
+_FRESH, _COASTING, _LOST = Health.FRESH, Health.COASTING, Health.LOST
 
 
 class Action:
@@ -67,7 +72,8 @@ class Supervisor:
         return tr
 
     def inside_fence(self, p) -> bool:
-        return all(lo <= x <= hi for x, lo, hi in zip(p, self.geofence_min, self.geofence_max))
+        lo, hi = self.geofence_min, self.geofence_max
+        return lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]
 
     def clamp_to_fence(self, p, margin: float = 0.2) -> tuple:
         return tuple(min(max(x, lo + margin), hi - margin)
@@ -78,21 +84,24 @@ class Supervisor:
         m = self.mode
         actions: list[str] = []
         link_ok = tel.heartbeat_age <= self.link_timeout
-        if m is FlightMode.CONNECTING:
+        if m is _CONNECTING:
             if link_ok:
-                self.go(t, FlightMode.PREFLIGHT, f"autopilot heartbeat ({tel.mode_name or 'unknown mode'})")
+                self.go(t, _PREFLIGHT, f"autopilot heartbeat ({tel.mode_name or 'unknown mode'})")
             return actions
-        if m is FlightMode.PREFLIGHT:
+        if m is _PREFLIGHT:
             if tel.armed and not tel.landed:
-                self.go(t, FlightMode.HOLD, "vehicle already armed and airborne: taking over in hold")
-                self._engaged = False
-                actions.append(Action.START_OFFBOARD)
-            elif want_flight and est.health is Health.FRESH:
-                self.go(t, FlightMode.ARMING, "take-off requested, estimator healthy")
+                # Hold where it is, so not before the mocap says where that is (the
+                # autopilot flies on meanwhile).
+                if est.health is _FRESH:
+                    self.go(t, _HOLD, "vehicle already armed and airborne: taking over in hold")
+                    self._engaged = False
+                    actions.append(Action.START_OFFBOARD)
+            elif want_flight and est.health is _FRESH:
+                self.go(t, _ARMING, "take-off requested, estimator healthy")
             return actions
-        if m is FlightMode.ARMING:
-            if est.health is not Health.FRESH:
-                self.go(t, FlightMode.PREFLIGHT, f"arming refused: estimator {est.health.value}")
+        if m is _ARMING:
+            if est.health is not _FRESH:
+                self.go(t, _PREFLIGHT, f"arming refused: estimator {est.health.value}")
                 return actions
             if t - self.since >= self.offboard_grace and not tel.in_offboard:
                 actions.append(Action.START_OFFBOARD)
@@ -124,20 +133,20 @@ class Supervisor:
         return actions
 
     def _failsafes(self, t: float, est: Estimate, actions: list[str]) -> None:
-        if est.health is Health.LOST and self.land_on_lost:
+        if est.health is _LOST and self.land_on_lost:
             self.autopilot_landing = True
             actions.append(Action.AUTOPILOT_LAND)
-            self.go(t, FlightMode.LAND, f"estimate lost (no pose for {est.age:.2f} s): autopilot land",
+            self.go(t, _LAND, f"estimate lost (no pose for {est.age:.2f} s): autopilot land",
                     failsafe=True)
             return
-        if self.mode in (FlightMode.HOLD, FlightMode.LAND):
+        if self.mode in (_HOLD, _LAND):
             return
-        if est.health is Health.COASTING and self.hold_on_coast:
-            self.go(t, FlightMode.HOLD, f"mocap coasting ({est.age:.2f} s): hold on the estimate",
+        if est.health is _COASTING and self.hold_on_coast:
+            self.go(t, _HOLD, f"mocap coasting ({est.age:.2f} s): hold on the estimate",
                     failsafe=True)
         elif not self.inside_fence(est.position):
             p = ", ".join(f"{c:.2f}" for c in est.position)
-            self.go(t, FlightMode.HOLD, f"geofence breach at [{p}]: hold", failsafe=True)
+            self.go(t, _HOLD, f"geofence breach at [{p}]: hold", failsafe=True)
 
     def hand_over(self, t: float, why: str) -> None:
         """Give the landing to the autopilot's own LAND mode (it is asked for until the

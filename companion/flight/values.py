@@ -6,6 +6,7 @@ otherwise (``*_usec``: microseconds of the sender's clock).
 """
 from __future__ import annotations
 
+import dataclasses
 import enum
 from dataclasses import dataclass, field
 
@@ -14,6 +15,36 @@ Quat = tuple[float, float, float, float]
 
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 IDENTITY: Quat = (1.0, 0.0, 0.0, 0.0)
+
+
+def quick_init(cls):
+    """A frozen dataclass built at the cost of a plain one: its ``__init__`` (same
+    parameters and defaults) stores into the instance dict, where the generated one goes
+    through ``object.__setattr__`` field by field -- twice the cost, for values built every
+    control tick. Equality, hashing, repr, ``dataclasses.replace`` and immutability are
+    the dataclass's own. Plain defaults only (no factories, no ``__post_init__``)."""
+    fs = dataclasses.fields(cls)
+    defaults, params = {}, []
+    for f in fs:
+        if f.default_factory is not dataclasses.MISSING or not f.init:
+            raise TypeError(f"{cls.__name__}.{f.name}: quick_init takes plain fields only")
+        if f.default is dataclasses.MISSING:
+            params.append(f.name)
+        else:
+            defaults[f"_d_{f.name}"] = f.default
+            params.append(f"{f.name}=_d_{f.name}")
+    if hasattr(cls, "__post_init__"):
+        raise TypeError(f"{cls.__name__}: quick_init does not run __post_init__")
+    body = "".join(f"    d[{f.name!r}] = {f.name}\n" for f in fs)
+    src = f"def __init__(self, {', '.join(params)}):\n    d = self.__dict__\n{body}"
+    ns = dict(defaults)
+    exec(compile(src, f"<{cls.__name__}.__init__>", "exec"), ns)  # source built from field names
+    init = ns["__init__"]
+    init.__qualname__ = f"{cls.__qualname__}.__init__"
+    init.__doc__ = cls.__init__.__doc__
+    init.__annotations__ = {**{f.name: f.type for f in fs}, "return": None}
+    cls.__init__ = init
+    return cls
 
 
 class Health(enum.Enum):
@@ -25,6 +56,7 @@ class Health(enum.Enum):
     LOST = "lost"
 
 
+@quick_init
 @dataclass(frozen=True)
 class MocapPose:
     """One motion-capture pose of the vehicle's rigid body, already in NED.
@@ -42,6 +74,7 @@ class MocapPose:
     t_arrival: float = 0.0  # companion time of arrival (for latency figures)
 
 
+@quick_init
 @dataclass(frozen=True)
 class Estimate:
     """The estimator's state, predicted to time ``t``."""
@@ -56,6 +89,7 @@ class Estimate:
     age: float = 0.0  # s since the last fused pose
 
 
+@quick_init
 @dataclass(frozen=True)
 class Reference:
     """What the vehicle should be doing now: flat outputs with derivatives and the
@@ -87,6 +121,7 @@ class SetpointForm(enum.Enum):
     RATES = "rates"  # body rates + thrust; the companion closes the attitude loop
 
 
+@quick_init
 @dataclass(frozen=True)
 class Setpoint:
     """One SET_ATTITUDE_TARGET worth of command. thrust: normalized 0..1 collective
@@ -124,6 +159,7 @@ class VehicleTelemetry:
     landed: bool = True
     mode_name: str = ""
     body_rates: Vec3 | None = None  # ATTITUDE rollspeed.. (rad/s, FRD)
+    rates_t: float = 0.0  # arrival time of those body rates (t is any message's)
     q: Quat | None = None  # ATTITUDE_QUATERNION
     accel_body: Vec3 | None = None  # HIGHRES_IMU specific force (m/s^2, FRD)
     position: Vec3 | None = None  # LOCAL_POSITION_NED (m)
