@@ -26,7 +26,17 @@ class AirframeConfig:
     motor_time_constant: first-order lag of each motor's thrust, s.
     drag_linear / drag_quadratic: body-frame translational drag, N/(m/s) and N/(m/s)^2
         per axis, applied to the air-relative velocity.
-    wind_ned: constant wind velocity, NED, m/s.
+    motor_thrust_scale: each motor's thrust at a command relative to motor_thrust_max
+        (manufacturing scatter of motors and props; PX4 motor order), 1.
+    battery_sag: fraction of the thrust per command lost once the battery has given
+        ``battery_hover_time`` seconds of hover (its voltage falling under load), 1; the
+        loss grows linearly with the charge drawn, counted as thrust x time, so a vehicle
+        on the ground draws nothing.
+    battery_hover_time: s of hover that draw the battery down to ``battery_sag``.
+    wind_ned: mean wind velocity, NED, m/s.
+    turbulence_std: Dryden turbulence, 1 sigma (horizontal, vertical), m/s; (0, 0) = none.
+    turbulence_length: its length scales (horizontal, vertical), m.
+    turbulence_seed: seeds the gusts (see air.DrydenWind).
     platforms: the floor around it: raised flat boxes (north_min, north_max, east_min,
         east_max, height), m, height of the top above the ground plane z = 0 (a landing
         pad, a table, a stage); only their tops are modelled, not their sides.
@@ -42,7 +52,13 @@ class AirframeConfig:
     motor_time_constant: float = 0.030
     drag_linear: tuple[float, float, float] = (0.10, 0.10, 0.15)
     drag_quadratic: tuple[float, float, float] = (0.02, 0.02, 0.04)
+    motor_thrust_scale: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    battery_sag: float = 0.0
+    battery_hover_time: float = 300.0
     wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    turbulence_std: tuple[float, float] = (0.0, 0.0)
+    turbulence_length: tuple[float, float] = (2.0, 1.0)
+    turbulence_seed: int = 0
     platforms: tuple[tuple[float, float, float, float, float], ...] = ()
     gravity: float = GRAVITY
     # Motor positions (x, y) in body FRD, m, and spin sign (+1 CCW seen from above, whose
@@ -57,6 +73,15 @@ class AirframeConfig:
                              f"{self.motor_thrust_min}, {self.motor_thrust_max} N")
         if self.motor_time_constant <= 0:
             raise ValueError(f"airframe: motor_time_constant {self.motor_time_constant} s must be > 0")
+        if len(self.motor_thrust_scale) != 4 or min(self.motor_thrust_scale) <= 0:
+            raise ValueError(f"airframe: motor_thrust_scale {self.motor_thrust_scale}: four "
+                             "factors > 0")
+        if not 0 <= self.battery_sag < 1 or self.battery_hover_time <= 0:
+            raise ValueError(f"airframe: battery_sag {self.battery_sag} must be in [0, 1) and "
+                             f"battery_hover_time {self.battery_hover_time} s > 0")
+        if min(self.turbulence_std) < 0 or min(self.turbulence_length) <= 0:
+            raise ValueError(f"airframe: turbulence_std {self.turbulence_std} m/s must be >= 0 "
+                             f"and turbulence_length {self.turbulence_length} m > 0")
         if not self.motor_layout:
             d = self.arm_length / math.sqrt(2.0)
             object.__setattr__(self, "motor_layout", (
@@ -78,5 +103,6 @@ class AirframeConfig:
 
     @property
     def hover_thrust(self) -> float:
-        """Collective normalized thrust (fraction of 4 x motor_thrust_max) that hovers."""
-        return self.mass * self.gravity / (4.0 * self.motor_thrust_max)
+        """Collective normalized thrust (fraction of 4 x motor_thrust_max) that hovers, with
+        a full battery: the truth, which the autopilot's parameters need not know."""
+        return self.mass * self.gravity / (sum(self.motor_thrust_scale) * self.motor_thrust_max)

@@ -51,7 +51,8 @@ class ArduPilotCore(AutopilotCore):
     def __init__(self, physics: QuadrotorPhysics, config: CoreConfig | None = None,
                  sysid: int = 1, compid: int = 1) -> None:
         af = physics.cfg
-        params = ParamStore(ardupilot_params(af.hover_thrust, af.thrust_curve))
+        tuning = (config or CoreConfig()).tuning
+        params = ParamStore(ardupilot_params(*tuning.values(af, (0.125, 0.6875), (-1.0, 1.0))))
         self.mode = STABILIZE
         self._sub = _HOLD
         self._target_t = -math.inf
@@ -230,12 +231,12 @@ class ArduPilotCore(AutopilotCore):
                 # set_throttle_out(thrust, apply_angle_boost=true): ArduPilot's
                 # get_throttle_boosted divides by cos(lean) clamped to [0.1, 1] and fades
                 # the output out between 84 and 90 deg (inverted_factor).
-                c = 1 - 2 * (p.qx * p.qx + p.qy * p.qy)
+                c = self._tilt_cos()
                 boost = min(1.0, max(0.0, 10.0 * c)) / min(1.0, max(c, 0.1))
                 self._thrust_sp = min(1.0, max(0.0, self._climb) * boost)
             else:
-                self._thrust_sp = self.pos_ctrl.climb_thrust(
-                    dt, p.vz, self._climb, hover, 1 - 2 * (p.qx * p.qx + p.qy * p.qy))
+                self._thrust_sp = self.pos_ctrl.climb_thrust(dt, p.vz, self._climb, hover,
+                                                             self._tilt_cos())
             return
         if p.landed and self._sub != _TAKEOFF:
             self._idle_on_ground()

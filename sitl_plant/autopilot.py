@@ -6,8 +6,17 @@ values, and writes motor commands back. A profile (px4.py, ardupilot.py) decides
 the inputs mean: modes, setpoint semantics, which poses are fused, failsafes.
 
 Per call of :meth:`update` (once per physics step) the core runs its outer loop (mode
-logic, position control) at ``outer_rate_hz`` and its inner loops (attitude, rate,
-mixer) at ``control_rate_hz``, both on the physics clock.
+logic, position control) at ``outer_rate_hz`` and its inner loops (IMU sample and
+attitude filter, attitude, rate, mixer) at ``control_rate_hz``, both on the physics
+clock.
+
+What the core knows is not the truth (``CoreConfig``): its attitude and body rates are
+its own filter's estimate from a noisy, biased IMU (imu.py), and that estimate is what
+it flies on and reports; its parameters (hover thrust, thrust curve) are those of a
+vehicle before tuning (``Tuning``); its mixer and rate loop are configured for a nominal
+airframe (``CoreConfig.model``), not the one flying. Its velocity is the truth (a
+vision-aided EKF's velocity, modelled as exact) and its position the fused vision
+(estimator.py).
 """
 from __future__ import annotations
 
@@ -19,8 +28,10 @@ from dataclasses import dataclass
 
 from fields.rotation import euler_to_quat
 
+from .airframe import AirframeConfig
 from .control import AttitudeController, Mixer, RateController, RateGains
 from .estimator import VisionFusion
+from .imu import Ahrs, FilterGains, ImuConfig
 from .params import ParamStore
 from .physics import QuadrotorPhysics
 from .position_control import PositionController
@@ -45,26 +56,53 @@ MAV_MODE_FLAG_SAFETY_ARMED = 128
 
 
 @dataclass(frozen=True)
-class ImuNoise:
-    """White noise of the HIGHRES_IMU samples: accel m/s^2, gyro rad/s (1 sigma)."""
+class Tuning:
+    """How far the autopilot's parameters are from the airframe's truth, as on a vehicle
+    before tuning (PX4's hover-thrust estimator and a thrust-stand THR_MDL_FAC, or
+    ArduPilot's MOT_HOVER_LEARN, not yet run).
 
-    accel_std: float = 0.05
-    gyro_std: float = 0.005
+    hover_error: MPC_THR_HOVER / MOT_THST_HOVER = true hover thrust x (1 + hover_error);
+    thrust_curve_error: THR_MDL_FAC / MOT_THST_EXPO = true thrust curve + this. Both
+    clipped to the parameter's range. ``Tuning.exact()``: a tuned vehicle."""
+
+    hover_error: float = 0.10
+    thrust_curve_error: float = -0.15
+
+    @classmethod
+    def exact(cls) -> "Tuning":
+        return cls(0.0, 0.0)
+
+    def values(self, airframe: AirframeConfig, hover_range: tuple[float, float],
+               curve_range: tuple[float, float]) -> tuple[float, float]:
+        """(hover thrust, thrust curve) parameter values for this airframe."""
+        hover = airframe.hover_thrust * (1.0 + self.hover_error)
+        curve = airframe.thrust_curve + self.thrust_curve_error
+        return (min(hover_range[1], max(hover_range[0], hover)),
+                min(curve_range[1], max(curve_range[0], curve)))
 
 
 @dataclass(frozen=True)
 class CoreConfig:
-    """Loop rates (Hz) and sensor noise of the emulated flight controller.
+    """Loop rates (Hz), sensors and what the emulated flight controller is configured with.
 
     The inner loops (attitude, rate, mixer) run at 250 Hz: slower than PX4's usual rate
     loop (IMU_GYRO_RATEMAX 400 Hz) but, at a 22 rad/s rate-loop bandwidth, the sample
     delay costs under 3 deg of phase, and it keeps a lockstep flight cheap.
+
+    imu / attitude_filter: the sensor errors and the filter the loops fly on (imu.py).
+    tuning: the hover-thrust and thrust-curve parameters against the truth.
+    model: the airframe the mixer and the rate loop's torque are configured for
+    (geometry, motor thrust, inertia); None: the nominal ``AirframeConfig()``, whatever
+    airframe flies.
     """
 
     control_rate_hz: float = 250.0
     outer_rate_hz: float = 50.0
     rate_gains: RateGains = RateGains()
-    imu_noise: ImuNoise = ImuNoise()
+    imu: ImuConfig = ImuConfig()
+    attitude_filter: FilterGains = FilterGains()
+    tuning: Tuning = Tuning()
+    model: AirframeConfig | None = None
     seed: int = 0
     land_detector: bool = True  # False: a fault, the land detector never fires in flight
     prearm_delay: float = 0.0  # s after boot that the pre-arm checks fail (EKF initialising)
@@ -82,9 +120,10 @@ class AutopilotCore(abc.ABC):
         self.cfg = config or CoreConfig()
         self.sysid, self.compid = sysid, compid
         af = physics.cfg
+        model = self.cfg.model or AirframeConfig()
         self.att_ctrl = AttitudeController()
         self.rate_ctrl = RateController(self.cfg.rate_gains)
-        self.mixer = Mixer(af, self._thrust_curve_param())
+        self.mixer = Mixer(model, self._thrust_curve_param())
         self.pos_ctrl = PositionController(af.gravity)
         self.vision = VisionFusion()
         # One noise stream per vehicle, reproducible from the seed.
@@ -93,7 +132,16 @@ class AutopilotCore(abc.ABC):
         self._outer_dt = 1.0 / self.cfg.outer_rate_hz
         self._next_ctrl = self._next_outer = physics.t
         self.next_due = physics.t
-        self._j = af.inertia
+        self._j = model.inertia
+        # Aligned at boot on the truth (as the accelerometer levels it and the vision gives
+        # the heading); from then on it runs on the IMU.
+        self.ahrs = Ahrs(self.cfg.imu, self.cfg.attitude_filter, self._rng,
+                         self.cfg.control_rate_hz, (physics.qw, physics.qx, physics.qy, physics.qz),
+                         physics.t)
+        self._placements = physics.placements
+        self._acc_motion: tuple | None = None  # NED m/s^2 from the velocity estimate
+        self._vel_prev: tuple | None = None  # (t, vx, vy, vz) at the last inner step
+        self._aided = False  # a position estimate (vision) at the last outer step
         self.armed = False
         self._armed_at = 0.0
         self._has_flown = False
@@ -293,6 +341,7 @@ class AutopilotCore(abc.ABC):
         t = self.phys.t
         if t + 1e-9 >= self._next_outer:
             self._next_outer = max(self._next_outer + self._outer_dt, t)
+            self._aided = self.position_estimate() is not None
             self._landed_bookkeeping(t)
             self._guidance(t, self._outer_dt)
         if t + 1e-9 >= self._next_ctrl:
@@ -326,14 +375,37 @@ class AutopilotCore(abc.ABC):
                   and t - max(self._armed_at, self._landed_since) >= preflight):
                 self.disarm("no take-off")
 
+    def _motion_acceleration(self, t: float) -> None:
+        """The acceleration the attitude filter takes out of the accelerometer (PX4
+        ATT_ACC_COMP): the derivative of the velocity estimate over the last inner-loop
+        step (half a step late); none without a position (the accelerometer is then taken
+        for gravity alone). Whether there is a position is decided at the outer rate."""
+        p = self.phys
+        prev = self._vel_prev
+        v = (p.t, p.vx, p.vy, p.vz)
+        self._vel_prev = v
+        if not self._aided or prev is None or v[0] - prev[0] < 1e-6:
+            self._acc_motion = None
+            return
+        h = 1.0 / (v[0] - prev[0])
+        self._acc_motion = ((v[1] - prev[1]) * h, (v[2] - prev[2]) * h, (v[3] - prev[3]) * h)
+
     def _inner(self, dt: float) -> None:
         p = self.phys
+        ahrs = self.ahrs
+        if p.placements != self._placements:
+            self._placements = p.placements  # moved by a scenario: boot-align there
+            ahrs.align((p.qw, p.qx, p.qy, p.qz))
+        self._motion_acceleration(p.t)
+        ahrs.update(p.t, dt, (p.qw, p.qx, p.qy, p.qz), (p.wx, p.wy, p.wz), p.accel,
+                    p.cfg.gravity, self._acc_motion,
+                    *self.vision.heading(p.t, self._position_timeout()))
         if not self.armed:
             p.commands = (0.0, 0.0, 0.0, 0.0)
             return
-        wx, wy, wz = p.wx, p.wy, p.wz
+        wx, wy, wz = ahrs.rates
         if self._q_sp is not None:
-            sp = self.att_ctrl.update((p.qw, p.qx, p.qy, p.qz), self._q_sp, self._ff)
+            sp = self.att_ctrl.update(ahrs.q, self._q_sp, self._ff)
         else:
             sp = self._rate_sp
         if self._rate_override is not None:
@@ -378,27 +450,18 @@ class AutopilotCore(abc.ABC):
         return 0.0
 
     def estimate(self) -> Estimate:
+        """What the telemetry reports: the attitude filter's attitude and body rates
+        (ATTITUDE, ATTITUDE_QUATERNION), the fused position, the velocity estimate."""
         p = self.phys
         pos = self.position_estimate()
         vel = (p.vx, p.vy, p.vz) if pos is not None else None
-        return Estimate(p.t, (p.qw, p.qx, p.qy, p.qz), (p.wx, p.wy, p.wz), pos, vel)
+        return Estimate(p.t, self.ahrs.q, self.ahrs.rates, pos, vel)
 
     def imu(self) -> ImuSample:
-        """Specific force and rates in body FRD with white noise (HIGHRES_IMU)."""
-        p = self.phys
-        g = p.cfg.gravity
-        ax, ay, az = p.accel
-        fx, fy, fz = ax, ay, az - g  # specific force in NED
-        qw, qx, qy, qz = p.qw, p.qx, p.qy, p.qz
-        # R^T f, inline (called at telemetry rate only, but keeps the sample cheap).
-        bx = (1 - 2 * (qy * qy + qz * qz)) * fx + 2 * (qx * qy + qw * qz) * fy + 2 * (qx * qz - qw * qy) * fz
-        by = 2 * (qx * qy - qw * qz) * fx + (1 - 2 * (qx * qx + qz * qz)) * fy + 2 * (qy * qz + qw * qx) * fz
-        bz = 2 * (qx * qz + qw * qy) * fx + 2 * (qy * qz - qw * qx) * fy + (1 - 2 * (qx * qx + qy * qy)) * fz
-        n = self.cfg.imu_noise
-        gs, asd = n.gyro_std, n.accel_std
-        r = self._rng.gauss
-        return ImuSample(p.t, (bx + r(0, asd), by + r(0, asd), bz + r(0, asd)),
-                         (p.wx + r(0, gs), p.wy + r(0, gs), p.wz + r(0, gs)))
+        """The last raw IMU sample (HIGHRES_IMU): specific force and rates in body FRD,
+        with the sensor's noise and gyro bias, at its own sample time."""
+        a = self.ahrs
+        return ImuSample(a.t, a.accel, a.gyro)
 
     def attitude_target(self) -> AttitudeSetpointEcho:
         """ATTITUDE_TARGET echo of what the controllers are tracking."""
@@ -409,8 +472,14 @@ class AutopilotCore(abc.ABC):
 
     # ---- helpers for profiles ----------------------------------------------------------
     def _yaw(self) -> float:
-        p = self.phys
-        return math.atan2(2 * (p.qw * p.qz + p.qx * p.qy), 1 - 2 * (p.qy * p.qy + p.qz * p.qz))
+        """Heading (rad) of the attitude estimate."""
+        qw, qx, qy, qz = self.ahrs.q
+        return math.atan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy * qy + qz * qz))
+
+    def _tilt_cos(self) -> float:
+        """Cosine of the attitude estimate's tilt."""
+        _, qx, qy, _ = self.ahrs.q
+        return 1 - 2 * (qx * qx + qy * qy)
 
     def _hold_position(self, dt: float, target, yaw: float, hover: float, tilt_max: float,
                        velocity_ff=(0.0, 0.0, 0.0)) -> None:
@@ -430,8 +499,7 @@ class AutopilotCore(abc.ABC):
         p = self.phys
         self._q_sp = tuple(float(v) for v in euler_to_quat(0.0, 0.0, yaw))
         self._ff = (0.0, 0.0, 0.0)
-        self._thrust_sp = self.pos_ctrl.climb_thrust(dt, p.vz, climb, hover,
-                                                     1 - 2 * (p.qx * p.qx + p.qy * p.qy))
+        self._thrust_sp = self.pos_ctrl.climb_thrust(dt, p.vz, climb, hover, self._tilt_cos())
 
     def _land(self, dt: float, speed: float, target, yaw: float, hover: float,
               tilt_max: float):

@@ -10,13 +10,15 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import logging
 import signal
 
 from .airframe import AirframeConfig
-from .autopilot import CoreConfig
+from .autopilot import CoreConfig, Tuning
 from .natnet import NatNetConfig
 from .runner import Plant, PlantConfig
+from .variation import draw_vehicle
 
 log = logging.getLogger("sitl_plant")
 
@@ -60,8 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--mocap-rate", type=float, default=120.0, metavar="HZ", help="mocap frame rate (120)")
     a("--mocap-noise", type=float, nargs=2, default=(0.0002, 0.001), metavar=("M", "RAD"),
       help="1-sigma position (m) and attitude (rad) noise (default 0.0002 0.001)")
-    a("--mocap-latency", type=float, nargs=2, default=(0.005, 0.0005), metavar=("S", "JITTER"),
-      help="exposure-to-transmit latency and its 1-sigma jitter, s (default 0.005 0.0005)")
+    a("--mocap-latency", type=float, nargs=2, default=(0.008, 0.001), metavar=("S", "JITTER"),
+      help="exposure-to-transmit latency and its 1-sigma jitter, s (default 0.008 0.001)")
     a("--mocap-dropout", type=float, nargs=3, default=(0.0, 0.0, 10), metavar=("P", "PBURST", "N"),
       help="per-frame drop probability, burst start probability, burst length in frames")
     a("--mocap-lost", type=float, nargs=2, default=(0.0, 0.5), metavar=("P", "S"),
@@ -78,6 +80,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--platform", type=float, nargs=5, action="append", default=[],
       metavar=("N0", "N1", "E0", "E1", "HEIGHT"), help="a raised flat floor (a pad, a table) "
       "over north N0..N1, east E0..E1 (m), its top HEIGHT m above the ground plane; repeatable")
+    a("--wind", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("N", "E", "D"),
+      help="mean wind, NED m/s (default calm)")
+    a("--turbulence", type=float, nargs=2, default=(0.0, 0.0), metavar=("H", "V"),
+      help="Dryden turbulence, 1-sigma horizontal and vertical, m/s (default none; a draughty "
+           "hall: 0.4 0.2 with --wind 2 0 0)")
+    a("--random-vehicle", type=int, metavar="SEED",
+      help="fly a random vehicle drawn from SEED (mass, inertia, motors, drag, battery, the "
+           "autopilot's hover thrust and thrust curve; sitl_plant.variation)")
+    a("--tuned", action="store_true",
+      help="the autopilot's hover thrust and thrust curve are the airframe's truth (default: "
+           "off it, as before tuning)")
     a("--prearm-delay", type=float, default=0.0, metavar="S",
       help="the pre-arm checks fail for the first S seconds of plant time (an EKF initialising)")
     a("--no-land-detector", action="store_true",
@@ -112,12 +125,21 @@ def config_from_args(args: argparse.Namespace) -> PlantConfig:
             outages=tuple(map(tuple, args.mocap_outage)),
             clock_jumps=tuple(map(tuple, args.mocap_clock_jump)),
             outage_below=tuple(args.mocap_outage_below) if args.mocap_outage_below else None)
-    return PlantConfig(airframe=AirframeConfig(platforms=tuple(map(tuple, args.platform))),
+    air = dict(wind_ned=tuple(args.wind), turbulence_std=tuple(args.turbulence),
+               turbulence_seed=args.seed)
+    airframe = AirframeConfig(platforms=tuple(map(tuple, args.platform)), **air)
+    core = CoreConfig(seed=args.seed, prearm_delay=args.prearm_delay,
+                      land_detector=not args.no_land_detector)
+    if args.random_vehicle is not None:
+        draw = draw_vehicle(args.random_vehicle, base=airframe, core=core)
+        airframe, core = dataclasses.replace(draw.airframe, **air), draw.core
+    if args.tuned:
+        core = dataclasses.replace(core, tuning=Tuning.exact())
+    return PlantConfig(airframe=airframe,
                        autopilot=args.autopilot, vehicles=args.vehicles, mavlink=args.mavlink,
                        natnet=natnet, physics_rate_hz=args.physics_rate, speedup=args.speedup,
                        truth_path=args.truth, truth_rate_hz=args.truth_rate,
-                       signing_key=args.signing_key, core=CoreConfig(seed=args.seed, prearm_delay=args.prearm_delay,
-                                                        land_detector=not args.no_land_detector))
+                       signing_key=args.signing_key, core=core)
 
 
 async def _main(cfg: PlantConfig) -> None:

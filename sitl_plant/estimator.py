@@ -1,7 +1,7 @@
 """The emulated autopilot's state estimate: IMU attitude plus fused external vision.
 
-What is modelled (and what is not): the attitude and body rates come from a perfect
-AHRS (truth) with gyro noise in the telemetry; the local position exists only while an
+What is modelled (and what is not): the attitude and body rates come from the core's
+IMU and attitude filter (imu.py), never the truth; the local position exists only while an
 external pose is fused: it is the last fused vision position, dead-reckoned with the
 inertial velocity (truth) from its measurement time (arrival minus the configured
 vision delay), and it is declared invalid after the no-aiding timeout (PX4
@@ -32,6 +32,14 @@ class VisionFusion:
         if yaw is not None:
             self.yaw = yaw
         self.count += 1
+
+    def heading(self, t: float, timeout: float) -> tuple[float | None, float]:
+        """(heading in rad, its measurement time in s) of the last fused pose: the attitude
+        filter's heading reference; heading None if there is none or it is older than
+        timeout s at time t."""
+        if self.yaw is None or t - self._t > timeout:
+            return None, math.nan
+        return self.yaw, self._t
 
     def position(self, t: float, velocity: Vec3, timeout: float) -> Vec3 | None:
         """Local position estimate at t (NED, m), or None when not valid."""

@@ -52,7 +52,9 @@ CLIENT_TIMEOUT = 10.0           # s without a keep-alive before a unicast client
 class NatNetConfig:
     """Mocap emitter settings. Noise is 1-sigma white noise: position_noise in m per axis,
     attitude_noise in rad per axis (a small random rotation). latency: s from exposure to
-    transmit; jitter: s, 1-sigma, added to it (never reordering frames). dropout: chance
+    transmit, by default 8 ms, not the 5 ms a companion is configured to assume (a
+    pipeline is never exactly what its user believes); jitter: s, 1-sigma, added to it
+    (never reordering frames). dropout: chance
     a frame is lost; burst_probability / burst_frames: chance a burst of that many frames
     starts; lost_tracking_probability / lost_tracking_duration: chance per frame that a body
     loses tracking, and for how long (s). outages: (start, duration) pairs, s of plant
@@ -72,8 +74,8 @@ class NatNetConfig:
     rate_hz: float = 120.0
     position_noise: float = 0.0002
     attitude_noise: float = 0.001
-    latency: float = 0.005
-    jitter: float = 0.0005
+    latency: float = 0.008
+    jitter: float = 0.001
     dropout: float = 0.0
     burst_probability: float = 0.0
     burst_frames: int = 10

@@ -33,9 +33,8 @@ def _i(name, default, lo, hi, desc) -> ParamSpec:
 
 
 def px4_params(hover_thrust: float, thrust_curve: float) -> tuple[ParamSpec, ...]:
-    """PX4 parameters emulated; hover thrust and thrust curve default to the airframe's
-    (a tuned vehicle: MPC_THR_HOVER learnt by the hover-thrust estimator, THR_MDL_FAC
-    identified on a thrust stand)."""
+    """PX4 parameters emulated; hover thrust and thrust curve are the vehicle's values
+    (autopilot.Tuning: by default off the airframe's truth, as before tuning)."""
     return (
         _f("MPC_THR_HOVER", hover_thrust, 0.1, 0.8, "norm",
            "hover thrust, used by position hold and land"),
@@ -74,7 +73,8 @@ def px4_params(hover_thrust: float, thrust_curve: float) -> tuple[ParamSpec, ...
 
 
 def ardupilot_params(hover_thrust: float, thrust_curve: float) -> tuple[ParamSpec, ...]:
-    """ArduCopter parameters emulated (defaults of Copter 4.5+)."""
+    """ArduCopter parameters emulated (defaults of Copter 4.5+; hover throttle and thrust
+    curve the vehicle's values, as for PX4)."""
     return (
         _f("MOT_THST_HOVER", hover_thrust, 0.125, 0.6875, "norm", "hover throttle"),
         _f("MOT_THST_EXPO", thrust_curve, -1.0, 1.0, "", "thrust curve exponent"),

@@ -6,6 +6,11 @@ Model (PAPER.md, NED world, FRD body, q = [w, x, y, z] body-to-NED):
     J w_dot  = tau - w x J w
     q_dot    = 1/2 q (x) [0, w]
     T_i_dot  = (T_i_cmd - T_i) / tau_motor
+    T_i_cmd  = s_i k_bat T_max ((1 - k) c_i + k c_i^2)
+
+with s_i each motor's thrust scatter, k_bat = 1 - sag min(1, charge / capacity) the
+battery's sag (charge drawn counted as thrust x time over the weight, i.e. in seconds
+of hover) and wind the mean wind plus Dryden turbulence (air.py) updated every 10 ms.
 
 Integration (second order, one derivative evaluation per step): two-step
 Adams-Bashforth for v and w, second-order Taylor for p, and for q the exact quaternion
@@ -28,6 +33,7 @@ from dataclasses import dataclass
 
 from fields.rotation import euler_to_quat, quat_to_euler
 
+from .air import DrydenWind
 from .airframe import AirframeConfig
 
 Vec3 = tuple[float, float, float]
@@ -80,8 +86,9 @@ class QuadrotorPhysics:
     """
 
     __slots__ = ("cfg", "t", "px", "py", "pz", "vx", "vy", "vz", "qw", "qx", "qy", "qz",
-                 "wx", "wy", "wz", "thrust", "commands", "landed", "accel",
-                 "_prev", "_prev_dt", "_lag_dt", "_lag_e", "_geom", "_inv_m", "_j", "_drag", "_wind")
+                 "wx", "wy", "wz", "thrust", "commands", "landed", "accel", "charge", "placements",
+                 "_prev", "_prev_dt", "_lag_dt", "_lag_e", "_geom", "_inv_m", "_j", "_drag", "_wind",
+                 "_tmax", "_sag", "_inv_cap", "_gusts", "_gust_next")
 
     def __init__(self, cfg: AirframeConfig | None = None, position: Vec3 = (0.0, 0.0, 0.0),
                  yaw: float = 0.0) -> None:
@@ -109,6 +116,14 @@ class QuadrotorPhysics:
         self._j = tuple(float(v) for v in c.inertia)
         self._drag = tuple(float(v) for v in c.drag_linear + c.drag_quadratic)
         self._wind = tuple(float(v) for v in c.wind_ned)
+        self._tmax = tuple(c.motor_thrust_max * k for k in c.motor_thrust_scale)
+        self._sag = c.battery_sag
+        self._inv_cap = 1.0 / (c.battery_hover_time * c.mass * c.gravity)  # 1/(N s)
+        self.charge = 0.0  # N s of thrust drawn from the battery
+        self.placements = 0  # counts set_state: the vehicle moved by a scenario, not by physics
+        self._gusts = (DrydenWind(c.wind_ned, c.turbulence_std, c.turbulence_length,
+                                  c.turbulence_seed) if max(c.turbulence_std) > 0 else None)
+        self._gust_next = self.t
 
     # -- inputs --------------------------------------------------------------------------
     def set_motor_commands(self, commands: tuple[float, float, float, float]) -> None:
@@ -128,6 +143,17 @@ class QuadrotorPhysics:
             self.thrust = tuple(float(v) for v in motor_thrusts)
         self.landed = False
         self._prev = None
+        self.placements += 1
+
+    @property
+    def wind(self) -> Vec3:
+        """The wind now (mean plus turbulence), NED, m/s."""
+        return self._wind
+
+    @property
+    def battery_factor(self) -> float:
+        """Thrust per command now relative to a full battery (1 = no sag yet)."""
+        return 1.0 - self._sag * min(1.0, self.charge * self._inv_cap)
 
     # -- dynamics ------------------------------------------------------------------------
     def _deriv(self, vx: float, vy: float, vz: float, qw: float, qx: float, qy: float,
@@ -165,14 +191,22 @@ class QuadrotorPhysics:
             tau = cfg.motor_time_constant
             self._lag_dt, self._lag_e = dt, math.exp(-dt / tau)
         e = self._lag_e
-        tmax, tmin, k = cfg.motor_thrust_max, cfg.motor_thrust_min, cfg.thrust_curve
+        tmin, k = cfg.motor_thrust_min, cfg.thrust_curve
+        s1, s2, s3, s4 = self._tmax
+        if self._sag:
+            b = self.battery_factor
+            s1, s2, s3, s4 = s1 * b, s2 * b, s3 * b, s4 * b
+        gusts = self._gusts
+        if gusts is not None and self.t >= self._gust_next - 1e-9:
+            self._wind = gusts.sample()
+            self._gust_next += gusts.dt
         c1, c2, c3, c4 = self.commands
         # Commanded thrust through the motor's thrust curve (held over the step); commands
         # are in [0, 1] and the curve is monotonic, so only the lower limit can bind.
-        g1 = tmax * ((1.0 - k) * c1 + k * c1 * c1)
-        g2 = tmax * ((1.0 - k) * c2 + k * c2 * c2)
-        g3 = tmax * ((1.0 - k) * c3 + k * c3 * c3)
-        g4 = tmax * ((1.0 - k) * c4 + k * c4 * c4)
+        g1 = s1 * ((1.0 - k) * c1 + k * c1 * c1)
+        g2 = s2 * ((1.0 - k) * c2 + k * c2 * c2)
+        g3 = s3 * ((1.0 - k) * c3 + k * c3 * c3)
+        g4 = s4 * ((1.0 - k) * c4 + k * c4 * c4)
         if tmin > 0.0:
             g1, g2, g3, g4 = (g if g > tmin else tmin for g in (g1, g2, g3, g4))
         # Forces at the start of the step (what the multistep formula needs); the lag itself
@@ -181,6 +215,7 @@ class QuadrotorPhysics:
         self.thrust = (g1 + (t1 - g1) * e, g2 + (t2 - g2) * e, g3 + (t3 - g3) * e, g4 + (t4 - g4) * e)
         (x1, y1, z1), (x2, y2, z2), (x3, y3, z3), (x4, y4, z4) = self._geom
         f = m1 + m2 + m3 + m4
+        self.charge += f * dt
         tx = x1 * m1 + x2 * m2 + x3 * m3 + x4 * m4
         ty = y1 * m1 + y2 * m2 + y3 * m3 + y4 * m4
         tz = z1 * m1 + z2 * m2 + z3 * m3 + z4 * m4

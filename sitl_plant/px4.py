@@ -61,7 +61,8 @@ class Px4Core(AutopilotCore):
     def __init__(self, physics: QuadrotorPhysics, config: CoreConfig | None = None,
                  sysid: int = 1, compid: int = 1) -> None:
         af = physics.cfg
-        params = ParamStore(px4_params(af.hover_thrust, af.thrust_curve))
+        tuning = (config or CoreConfig()).tuning
+        params = ParamStore(px4_params(*tuning.values(af, (0.1, 0.8), (0.0, 1.0))))
         self.mode = AUTO_LOITER  # PX4 without RC boots into Hold
         self._stream_start = -math.inf
         self._stream_last = -math.inf
@@ -90,8 +91,9 @@ class Px4Core(AutopilotCore):
 
     def _land_detector(self, t: float, dt: float) -> bool:
         p = self.phys
+        w = self.ahrs.rates
         return self._lander.update(t, self.armed, self._thrust_sp, (p.vx, p.vy, p.vz),
-                                   math.hypot(p.wx, p.wy))
+                                   math.hypot(w[0], w[1]))
 
     def _disarm_delays(self) -> tuple[float, float]:
         return self.params["COM_DISARM_LAND"], self.params["COM_DISARM_PRFLT"]

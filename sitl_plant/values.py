@@ -152,8 +152,9 @@ class VehicleStatus:
 class Estimate:
     """The autopilot's own state estimate (what its telemetry reports).
 
-    Attitude and rates come from its IMU-driven estimator (modelled as truth plus gyro
-    noise); position exists only while external vision is being fused.
+    Attitude and rates come from its IMU and attitude filter (imu.py: noisy, biased gyro,
+    the filter's own error), not the truth; position exists only while external vision
+    is being fused.
     """
 
     t: float
@@ -165,7 +166,8 @@ class Estimate:
 
 @dataclass(frozen=True)
 class ImuSample:
-    """HIGHRES_IMU content: specific force (m/s^2) and rates (rad/s) in body FRD, noisy."""
+    """HIGHRES_IMU content: specific force (m/s^2) and rates (rad/s) in body FRD, as the
+    sensor gives them (noise, and the gyro's bias)."""
 
     t: float
     accel: Vec3

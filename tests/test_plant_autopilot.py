@@ -7,10 +7,16 @@ import math
 import pytest
 
 from fields.rotation import euler_to_quat, quat_to_euler
+from sitl_plant.autopilot import CoreConfig, Tuning
+from sitl_plant.imu import ImuConfig
 from sitl_plant.values import AttitudeTarget, ExternalPose, LandedState, MavResult, PoseSource
 from sitl_plant.vehicle import Vehicle, arm_command, mode_command, vision_pose
 
 LEVEL = (1.0, 0.0, 0.0, 0.0)
+# Setpoint semantics are checked on a tuned vehicle with a perfect IMU, so that what is
+# measured is the semantics, not the sensing (tests/test_plant_sensors.py) or the tuning
+# (tests/test_plant_variation.py).
+EXACT = CoreConfig(imu=ImuConfig.perfect(), tuning=Tuning.exact())
 
 
 def q_euler(roll=0.0, pitch=0.0, yaw=0.0):
@@ -76,8 +82,8 @@ def test_px4_offboard_needs_a_second_of_setpoints_above_2hz():
     assert st.mode_name == "OFFBOARD" and st.custom_mode == 6 << 16
 
 
-def _px4_in_offboard(altitude=2.0) -> Vehicle:
-    v = Vehicle("px4")
+def _px4_in_offboard(altitude=2.0, core: CoreConfig | None = EXACT) -> Vehicle:
+    v = Vehicle("px4", core_config=core)
     hover = v.params["MPC_THR_HOVER"]
     fly(v, 1.2, AttitudeTarget(7, LEVEL, (0, 0, 0), hover))
     assert v.command(arm_command()).result == MavResult.ACCEPTED
@@ -177,8 +183,8 @@ def test_px4_takeoff_command_climbs_and_holds():
 
 
 # ---- ArduPilot ---------------------------------------------------------------------------
-def _ap_guided(mode=4, altitude=2.0, options=0) -> Vehicle:
-    v = Vehicle("ardupilot")
+def _ap_guided(mode=4, altitude=2.0, options=0, core: CoreConfig | None = EXACT) -> Vehicle:
+    v = Vehicle("ardupilot", core_config=core)
     v.set_param("GUID_OPTIONS", options)
     fly(v, 0.2, None)
     assert v.command(mode_command(mode)).result == MavResult.ACCEPTED

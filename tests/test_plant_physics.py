@@ -9,10 +9,11 @@ from scipy.integrate import solve_ivp
 
 from fields.rotation import euler_to_quat, quat_multiply, quat_to_euler, quat_to_matrix
 from sitl_plant.airframe import AirframeConfig
+from sitl_plant.autopilot import CoreConfig, Tuning
 from sitl_plant.control import AttitudeController, Mixer
 from sitl_plant.physics import QuadrotorPhysics
 from sitl_plant.values import AttitudeTarget
-from sitl_plant.vehicle import Vehicle, arm_command, mode_command, vision_pose
+from sitl_plant.vehicle import Vehicle, vision_pose
 
 NO_DRAG = AirframeConfig(drag_linear=(0.0, 0.0, 0.0), drag_quadratic=(0.0, 0.0, 0.0))
 
@@ -145,20 +146,12 @@ def test_attitude_norm_and_rotational_invariants_do_not_drift():
     assert e_drift < 1e-3 and h_drift < 1e-3
 
 
-def _flying_px4(thrust: float | None = None) -> Vehicle:
-    """A PX4-profile vehicle in OFFBOARD, hovering at 2 m, with perfect vision fused."""
-    v = Vehicle("px4")
-    hover = v.params["MPC_THR_HOVER"]
-    q_level = (1.0, 0.0, 0.0, 0.0)
-    t_end = v.t + 1.2
-    while v.t < t_end:
-        v.external_pose(vision_pose(v.truth()))
-        v.set_attitude_target(AttitudeTarget(7, q_level, (0, 0, 0), hover))
-        v.run(0.02)
-    assert v.command(arm_command()).result == 0
-    assert v.command(mode_command(6)).result == 0
-    v.physics.set_state((0.0, 0.0, -2.0), motor_thrusts=(v.physics.cfg.mass * 9.80665 / 4,) * 4)
-    return v
+def _flying_px4() -> Vehicle:
+    """A tuned PX4-profile vehicle (its MPC_THR_HOVER and THR_MDL_FAC the airframe's) in
+    OFFBOARD, hovering at 2 m, with perfect vision fused."""
+    from test_plant_sensors import _hovering
+
+    return _hovering(CoreConfig(tuning=Tuning.exact()))
 
 
 def _fly(v: Vehicle, sp: AttitudeTarget, duration: float, log=None):
@@ -175,6 +168,7 @@ def _fly(v: Vehicle, sp: AttitudeTarget, duration: float, log=None):
 
 
 def test_hover_thrust_holds_altitude_in_offboard():
+    """On a tuned vehicle MPC_THR_HOVER hovers (an untuned one: test_plant_variation)."""
     v = _flying_px4()
     hover = v.params["MPC_THR_HOVER"]
     _fly(v, AttitudeTarget(7, (1.0, 0.0, 0.0, 0.0), (0, 0, 0), hover), 5.0)

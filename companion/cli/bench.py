@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import json
 
 TARGETS = {  # name -> (module, options for its measure())
@@ -18,6 +19,7 @@ TARGETS = {  # name -> (module, options for its measure())
     "fleet": ("companion.lab.bench", {"what": "fleet"}),
     "soak": ("companion.lab.bench", {"what": "soak"}),
     "soak-realtime": ("companion.lab.bench", {"what": "soak_realtime"}),
+    "robustness": ("companion.lab.robustness", {}),
 }
 
 
@@ -26,11 +28,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--quick", action="store_true",
                         help="fewer repetitions (a smoke run; figures are noisier)")
+    parser.add_argument("--vehicles", type=int, metavar="N",
+                        help="robustness: random vehicles per autopilot profile (default 50)")
+    parser.add_argument("--seed", type=int, metavar="S",
+                        help="robustness: seed of the vehicles drawn (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
     name, options = TARGETS[args.target]
     module = importlib.import_module(name)
+    options = dict(options)
+    params = inspect.signature(module.measure).parameters
+    any_keyword = any(p.kind is p.VAR_KEYWORD for p in params.values())
+    for opt in ("vehicles", "seed"):
+        value = getattr(args, opt, None)
+        if value is None:
+            continue
+        if opt not in params and not any_keyword:
+            print(f"flatfield bench {args.target}: --{opt} does not apply to this target")
+            return 2
+        options[opt] = value
     figures = module.measure(quick=args.quick, **options)
     print(json.dumps(figures, indent=2) if args.json else module.format_table(figures))
     return 0

@@ -2,9 +2,11 @@
 together in one process, no sockets, faster than real time and deterministic.
 
 The plant is the same `sitl_plant.Vehicle` the UDP tests fly; mocap poses are sampled
-from its ground truth with noise and latency as a mocap system would deliver them, the
-companion forwards them to the autopilot as external vision, and every figure is taken
-from the plant's truth -- never from the companion's own estimate.
+from its ground truth with noise, latency and jitter as a mocap system would deliver
+them (a latency that is not the one the service's config assumes), stamped as the
+service's NatNet receiver stamps them, the companion forwards them to the autopilot as
+external vision, and every figure is taken from the plant's truth -- never from the
+companion's own estimate.
 """
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.adapters.natnet import FrameClock
 from companion.flight.autopilot import flavour
 from companion.config import Config
 from companion.flight.core import FlightCore
@@ -27,10 +30,27 @@ __all__ = ["MocapModel", "LockstepSim", "SimResult"]
 
 @dataclass(frozen=True)
 class MocapModel:
+    """The mocap as it delivers poses to the service, on the plant's clock.
+
+    rate_hz: frames per second. sigma_position (m per axis) and sigma_attitude (rad per
+    axis, a small random rotation): 1-sigma white noise. latency: s from exposure to
+    arrival, the truth, which the service does not know (it assumes its config's
+    ``mocap.latency``, 5 ms by default); jitter: s, 1 sigma, added to each frame's delay
+    (never below zero, never reordering frames). dropouts: (start, end) intervals, s,
+    with no frames.
+
+    Each pose reaches the service at its arrival, stamped as
+    ``companion.adapters.natnet.NatNetReceiver`` stamps it: the exposure time (Motive's
+    timestamp) plus the least delay of the last 2 s (``FrameClock``), minus the config's
+    latency. So its stamp is off its exposure by the latency's error and the jitter's
+    spread, as on the vehicle.
+    """
+
     rate_hz: float = 120.0
     sigma_position: float = 0.001  # m
     sigma_attitude: float = 0.002  # rad
-    latency: float = 0.005  # s
+    latency: float = 0.008  # s
+    jitter: float = 0.001  # s
     dropouts: tuple = ()  # (start, end) intervals with no frames
 
 
@@ -73,6 +93,9 @@ class LockstepSim:
         self._queue: deque = deque()
         self.setpoints = 0
         self._seq = 0
+        self._clock = FrameClock()
+        self._last_arrival = -np.inf
+        self.stamp_errors: list = []  # s: each pose's stamp minus its exposure time
 
     def _mocap_frame(self, t: float) -> None:
         if any(a <= t < b for a, b in self.mocap.dropouts):
@@ -81,15 +104,24 @@ class LockstepSim:
         m = self.mocap
         p = np.array(tr.position) + self.rng.normal(0.0, m.sigma_position, 3)
         q = quat_multiply(np.array(tr.q), axis_angle_to_quat(self.rng.normal(0.0, m.sigma_attitude, 3)))
+        delay = m.latency + (self.rng.normal(0.0, m.jitter) if m.jitter else 0.0)
+        arrival = max(t + max(delay, 0.0), self._last_arrival)  # a stream never reorders
+        self._last_arrival = arrival
+        # Frames are stamped in arrival order, so the least-delay window sees what the
+        # service's receiver would have seen by then.
+        stamp = self._clock.arrival(t, arrival) - self.cfg.mocap.latency
+        if len(self.stamp_errors) < 100_000:
+            self.stamp_errors.append(stamp - t)
         self._seq += 1
-        self._queue.append((t + m.latency, MocapPose(t, tuple(p), tuple(q), self._seq, True, 0.0, t + m.latency)))
+        self._queue.append((arrival, MocapPose(stamp, tuple(p), tuple(q), self._seq, True, 0.0,
+                                               arrival)))
 
     def _telemetry(self, t: float) -> VehicleTelemetry:
         tel = self.plant.telemetry()
         st = tel.status
         return VehicleTelemetry(t=t, armed=st.armed, in_offboard=self.flavour.in_offboard(st.custom_mode),
                                 landed=st.landed_state == LandedState.ON_GROUND, mode_name=st.mode_name,
-                                body_rates=tuple(tel.estimate.rates), q=tuple(tel.estimate.q),
+                                body_rates=tuple(tel.estimate.rates), rates_t=t, q=tuple(tel.estimate.q),
                                 heartbeat_age=0.0)
 
     def _act(self, action: str) -> None:
