@@ -4,9 +4,10 @@ turn a scheduling delay into a red test. Tight timing figures are printed by the
 benchmarks (`flatfield bench loop`, `bench soak-realtime`), not asserted here."""
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
+
+from companion.adapters.flightlog import read_events
 
 # The service promises the autopilot an unbroken setpoint stream: PX4 wants >= 2 Hz
 # (COM_OF_LOSS_T 1 s after that), ArduPilot GUID_TIMEOUT 3 s. A control loop that never
@@ -34,13 +35,9 @@ def wait_for_mode(flights: Path, mode: str, timeout: float, *, alive=None) -> fl
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         for events in sorted(flights.glob("*/events.jsonl")):
-            for line in events.read_text().splitlines():
-                try:
-                    e = json.loads(line)
-                except ValueError:  # a line being written
-                    continue
-                if e.get("kind") == "transition" and e.get("new") == mode:
-                    return float(e["t"])
+            for e in read_events(events):
+                if e.kind == "transition" and e.fields.get("new") == mode:
+                    return e.t
         if alive is not None and not alive():
             raise AssertionError(f"the service stopped before {mode}")
         time.sleep(_POLL_S)

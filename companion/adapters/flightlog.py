@@ -44,7 +44,7 @@ import numpy as np
 from companion.flight.values import FlightMode, Health, SetpointForm, TickLog, Transition
 
 __all__ = ["FlightLog", "FlightRecord", "FlightEvent", "read_flight", "list_flights",
-           "TICK_COLUMNS", "FLUSH_INTERVAL", "write_csv"]
+           "TICK_COLUMNS", "FLUSH_INTERVAL", "write_csv", "read_events"]
 
 log = logging.getLogger("companion.flightlog")
 
@@ -384,7 +384,7 @@ def read_flight(path: Path | str) -> FlightRecord:
         sp_thrust=nums("sp_thrust"), sp_thrust_n=nums("sp_thrust_n"), sp_form=strs("sp_form"),
         sp_saturated=nums("sp_saturated") == 1.0,
         extra={c: nums(c) for c in extra_cols},
-        events=_read_events(path / "events.jsonl"), skipped_rows=skipped)
+        events=read_events(path / "events.jsonl"), skipped_rows=skipped)
 
 
 def _read_records(path: Path, meta: dict) -> tuple[list, np.ndarray, dict, int]:
@@ -464,7 +464,9 @@ def write_csv(rec: FlightRecord, out) -> int:
     return len(rec)
 
 
-def _read_events(path: Path) -> tuple[FlightEvent, ...]:
+def read_events(path: Path) -> tuple[FlightEvent, ...]:
+    """The events of an events.jsonl; a line cut short (being written, or by a kill) is
+    left out."""
     out = []
     if not path.exists():
         return ()

@@ -377,18 +377,10 @@ def measure_cpu(seconds: float, rates=(200.0, 500.0)) -> dict:
 
 def _events(flights, kind: str) -> list[dict]:
     """The events of one kind from the (one) flight under ``flights``, as dicts."""
-    import json
+    from companion.adapters.flightlog import read_events
 
-    out = []
-    for path in sorted(flights.glob("*/events.jsonl")):
-        for line in path.read_text().splitlines():
-            try:
-                e = json.loads(line)
-            except ValueError:  # a line being written
-                continue
-            if e.get("kind") == kind:
-                out.append(e)
-    return out
+    return [{"t": e.t, **e.fields} for path in sorted(flights.glob("*/events.jsonl"))
+            for e in read_events(path) if e.kind == kind]
 
 
 def _follow_time(flights) -> float | None:
