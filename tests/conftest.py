@@ -14,12 +14,16 @@ import pytest
 # A third worker running lockstep beside both lanes starved the flights on a 2-core
 # machine (measured: 2-6 of ~470 tests failing per run on mocap gaps over 150 ms and
 # control rates under 90 %, against 1 with two workers). The lanes hold about equal
-# flight time.
+# flight time (measured: a 310 s, b 290 s on an idle 2-core machine); the worker done
+# first takes the lockstep and unit tests meanwhile. Flights shared by several tests
+# (module-scoped fixtures in test_faults.py and test_bringup.py) rely on a module's
+# tests running together, which a lane (one work unit of --dist loadgroup) keeps.
 FLIGHT_LANES = {
     "test_faults.py": "flights-a", "test_plant_mavlink.py": "flights-a",
-    "test_service_notify.py": "flights-a", "test_landing_flights.py": "flights-a",
+    "test_landing_flights.py": "flights-a",
     "test_fleet.py": "flights-b", "test_e2e.py": "flights-b", "test_faults_zenoh.py": "flights-b",
     "test_soak.py": "flights-b", "test_security.py": "flights-b", "test_bringup.py": "flights-b",
+    "test_service_notify.py": "flights-b",
 }
 
 

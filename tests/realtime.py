@@ -28,17 +28,29 @@ RATE_FLOOR = 0.75
 _POLL_S = 0.05
 
 
-def wait_for_mode(flights: Path, mode: str, timeout: float, *, alive=None) -> float:
-    """Wait until the flight log under `flights` (one vehicle's) records a transition to
-    `mode`; return its time (s, the service's monotonic clock). `alive()` returning False
-    (the service died) or `timeout` s passing fails the wait."""
+def wait_for_event(flights: Path, match, timeout: float, *, alive=None, runs: str = "*",
+                   what: str = "the event"):
+    """Wait until a flight log under `flights` whose folder matches the glob `runs` holds
+    an event for which `match(event)` is true; return that event. `alive()` returning
+    False (the service died) or `timeout` s passing fails the wait, naming `what`."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        for events in sorted(flights.glob("*/events.jsonl")):
+        for events in sorted(flights.glob(f"{runs}/events.jsonl")):
             for e in read_events(events):
-                if e.kind == "transition" and e.fields.get("new") == mode:
-                    return e.t
+                if match(e):
+                    return e
         if alive is not None and not alive():
-            raise AssertionError(f"the service stopped before {mode}")
+            raise AssertionError(f"the service stopped before {what}")
         time.sleep(_POLL_S)
-    raise AssertionError(f"no transition to {mode} within {timeout} s")
+    raise AssertionError(f"no {what} within {timeout} s")
+
+
+def wait_for_mode(flights: Path, mode: str, timeout: float, *, alive=None,
+                  runs: str = "*") -> float:
+    """Wait until the flight log under `flights` (one vehicle's, or the runs matching the
+    glob `runs`) records a transition to `mode`; return its time (s, the service's
+    monotonic clock). `alive()` returning False (the service died) or `timeout` s passing
+    fails the wait."""
+    e = wait_for_event(flights, lambda e: e.kind == "transition" and e.fields.get("new") == mode,
+                       timeout, alive=alive, runs=runs, what=f"transition to {mode}")
+    return e.t

@@ -2,13 +2,13 @@
 safe behaviour asserted; and bounded fuzzing of configuration input."""
 from __future__ import annotations
 
-import contextlib
 import math
 import random
 import signal
 import socket
 import sys
 import time
+import traceback
 
 import numpy as np
 import pytest
@@ -35,6 +35,13 @@ def _on_field(v) -> None:
     assert v.companion.poll() is None, (v.folder / "companion.log").read_text()[-2000:]
 
 
+# s the restarted service is watched once it has the link: a wrong take-off from the
+# ground would be under way by then (the offboard grace, 1.5 s, the arm, then the climb:
+# about 3 s from the link to TAKEOFF), and an airborne vehicle is taken over in hold at
+# the first fresh pose, a frame (8 ms) after the link.
+RESTART_WATCH_S = 6.0
+
+
 @pytest.mark.timeout(180)
 def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
     """The service is killed (SIGKILL: no clean-up) while following; the autopilot runs
@@ -50,7 +57,10 @@ def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
         time.sleep(0.5)
         second = _spawn(argv, tmp_path / "second.log")
         try:
-            time.sleep(10.0)
+            # The restarted run (the second folder) has the link, then is watched.
+            wait_for_mode(v.flights, "preflight", 60.0, runs="uav1-*-2",
+                          alive=lambda: second.poll() is None)
+            time.sleep(RESTART_WATCH_S)
             assert second.poll() is None, (tmp_path / "second.log").read_text()[-2000:]
         finally:
             _stop(second, 40.0)  # SIGTERM: lands
@@ -170,37 +180,102 @@ class _Relay:
         self.b.close()
 
 
-@contextlib.contextmanager
-def _relayed(tmp_path):
-    """A solo flight with a :class:`_Relay` in front of the service's MAVLink port, on
-    the field; yields (the Solo, the relay)."""
+class _Phases:
+    """Faults injected in turn into one flight, so that the take-off and the landing are
+    paid once: each phase's marks (service clock, counts) by name, or why it failed. A
+    phase after a failed one does not run; a test asking for it is told which phase
+    failed and how."""
+
+    def __init__(self, folder) -> None:
+        self.folder = folder
+        self.marks: dict[str, dict] = {}
+        self.failed: tuple[str, str] | None = None
+        self.rec = self.truth = None
+
+    def run(self, name: str, phase) -> None:
+        if self.failed is not None:
+            return
+        try:
+            self.marks[name] = phase() or {}
+        except Exception:
+            self.failed = (name, traceback.format_exc(limit=-3))
+
+    def of(self, name: str) -> dict:
+        """The marks of phase `name`; fails naming the phase that failed at or before it."""
+        if name not in self.marks:
+            where, why = self.failed or (name, "not run")
+            log = (self.folder / "companion.log").read_text()[-1500:]
+            raise AssertionError(f"the shared flight failed in the phase {where!r}, so "
+                                 f"{name!r} has no result:\n{why}\ncompanion log:\n{log}")
+        return self.marks[name]
+
+    def read(self) -> None:
+        runs = list((self.folder / "flights").glob("uav1-*"))
+        if runs and (self.folder / "truth.csv").exists():
+            self.rec, self.truth = read_flight(runs[0]), read_truth(self.folder / "truth.csv")
+
+
+def _lossy(v, relay) -> dict:
+    """20 % lost, 10 % duplicated, 10 % reordered each way for 8 s; 1 s clean after."""
+    before = relay.dropped, relay.duplicated, relay.reordered
+    relay.loss, relay.duplicate, relay.reorder = 0.2, 0.1, 0.1
+    t0 = time.monotonic()
+    time.sleep(8.0)
+    t1 = time.monotonic()
+    relay.loss = relay.duplicate = relay.reorder = 0.0
+    time.sleep(1.0)
+    assert v.companion.poll() is None
+    counts = [a - b for a, b in zip((relay.dropped, relay.duplicated, relay.reordered), before)]
+    return {"t0": t0, "t1": t1, "counts": counts}
+
+
+def _link_cuts(v, relay) -> dict:
+    """A 0.5 s cut, 5 s of link, a 5 s cut, 4 s of link; then the stop."""
+    t_start = time.monotonic()
+    before = relay.dropped
+    relay.cut = True
+    time.sleep(0.5)
+    relay.cut = False
+    time.sleep(5.0)
+    relay.cut = True
+    t_long = time.monotonic()
+    time.sleep(5.0)
+    relay.cut = False
+    time.sleep(4.0)
+    return {"t_start": t_start, "t_long": t_long, "dropped": relay.dropped - before}
+
+
+@pytest.fixture(scope="module")
+def relayed(tmp_path_factory):
+    """One flight with a :class:`_Relay` in front of the service's MAVLink port, the
+    MAVLink faults in turn once it is on the field: a lossy link, then the link cuts --
+    last, as the long one ends in the autopilot's failsafe. Each test looks at its own
+    phase's window of the flight log and the truth (the hostile mocap frames fly alone:
+    their test reads the whole flight's pose counts). Returns the :class:`_Phases`, the
+    flight log and truth read."""
+    folder = tmp_path_factory.mktemp("relayed")
     port = free_port()
     relay = _Relay(port)
+    f = _Phases(folder)
     try:
-        with solo(tmp_path, {"link": {"url": f"udpin:127.0.0.1:{port}"}},
+        with solo(folder, {"link": {"url": f"udpin:127.0.0.1:{port}"}},
                   mavlink_port=relay.port) as v:
-            _on_field(v)
-            yield v, relay
+            f.run("take-off to the field", lambda: _on_field(v))
+            f.run("lossy link", lambda: _lossy(v, relay))
+            f.run("link cuts", lambda: _link_cuts(v, relay))
     finally:
         relay.close()
+    f.read()
+    return f
 
 
-@pytest.mark.timeout(180)
-def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_path):
+@pytest.mark.timeout(240)
+def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(relayed):
     """0.5 s without MAVLink: below PX4's COM_OF_LOSS_T (1 s), flight goes on in the
     field. 5 s: the autopilot's offboard-loss failsafe holds the vehicle; when the link
     comes back the service sees it out of offboard and yields -- it does not fight."""
-    with _relayed(tmp_path) as (_, relay):
-        relay.cut = True
-        time.sleep(0.5)
-        relay.cut = False
-        time.sleep(5.0)
-        relay.cut = True
-        t_long = time.monotonic()
-        time.sleep(5.0)
-        relay.cut = False
-        time.sleep(4.0)
-    rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
+    m = relayed.of("link cuts")
+    rec, truth, t_long = relayed.rec, relayed.truth, m["t_long"]
     trans = [(e.t, e.fields.get("new"), e.fields.get("reason", "")) for e in rec.events
              if e.kind == "transition"]
     before_long = [x for x in trans if x[0] < t_long]
@@ -216,14 +291,14 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(tmp_
     # The forwarded vision rides the same link: in the long cut PX4 loses its position
     # too and its failsafe lands the vehicle without one (level, descending, drifting
     # with the speed it had). Whatever the autopilot chose, it came down gently.
-
-    truth = read_truth(tmp_path / "truth.csv")
     vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
     assert np.max(vz) < 1.0  # m/s down, at most: no fall
     descent, drift = _descent_and_drift(truth, t_long - _clock_offset(truth, rec, 0.0))
-    plant_log = (tmp_path / "plant.log").read_text()
-    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; "
-          f"dropped {relay.dropped} MAVLink datagrams; after the long cut: {after}; "
+    # The earlier phases had no failsafe (their tests say so): a failsafe mode in the
+    # plant's log is the long cut's.
+    plant_log = (relayed.folder / "plant.log").read_text()
+    print(f"longest flight-log gap from the cuts on {_log_gap(rec, m['t_start']) * 1e3:.1f} ms; "
+          f"dropped {m['dropped']} MAVLink datagrams; after the long cut: {after}; "
           f"max descent {descent:.2f} m/s; horizontal drift from the cut {drift:.2f} m")
     assert "AUTO.LAND" in plant_log or "AUTO.LOITER" in plant_log or "Hold" in plant_log
 
@@ -296,29 +371,25 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
     assert np.abs(rad).max() < 0.05
 
 
-@pytest.mark.timeout(180)
-def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(tmp_path):
+@pytest.mark.timeout(240)
+def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(relayed):
     """20 % of MAVLink datagrams lost each way, 10 % duplicated, 10 % reordered, for 8 s
     while following: no failsafe, still following, tracking held (truth)."""
     from fields.paper import radial_error
 
-    with _relayed(tmp_path) as (_, relay):
-        relay.loss, relay.duplicate, relay.reorder = 0.2, 0.1, 0.1
-        t0 = time.monotonic()
-        time.sleep(8.0)
-        t1 = time.monotonic()
-        relay.loss = relay.duplicate = relay.reorder = 0.0
-        time.sleep(1.0)
-    rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
-    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
+    m = relayed.of("lossy link")
+    rec, truth, t0, t1 = relayed.rec, relayed.truth, m["t0"], m["t1"]
+    # No failsafe up to the end of this phase (the link cuts come later).
+    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")
+          and e.t <= t1 + 1.0]
     assert not fs, fs
     assert set(rec.mode[(rec.t >= t0) & (rec.t <= t1)]) == {"follow"}
-    truth = read_truth(tmp_path / "truth.csv")
     t_plant0 = _clock_offset(truth, rec, 0.0)
     w = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t1)
     rad = radial_error(truth.position[w])
+    lost, duplicated, reordered = m["counts"]
     print(f"longest flight-log gap {_log_gap(rec, t0, t1) * 1e3:.1f} ms; "
-          f"lossy link: {relay.dropped} lost, {relay.duplicated} duplicated, {relay.reordered} "
+          f"lossy link: {lost} lost, {duplicated} duplicated, {reordered} "
           f"reordered; radial RMS {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm, max "
           f"{np.abs(rad).max() * 1e3:.1f} mm")
     assert np.abs(rad).max() < 0.05
@@ -435,48 +506,74 @@ def test_one_second_mocap_outage_holds_lands_and_the_estimate_recovers(tmp_path)
           f"descent {descent:.2f} m/s; landed and disarmed")
 
 
-@pytest.mark.timeout(120)
-def test_permanent_mocap_loss_lands_blind_and_disarms(tmp_path):
+# The mocap clock jumps (T_FAULT, T_FAULT + 3 s) and later the permanent mocap loss
+# (T_LOSS) in one flight: the clock test's window ends at T_FAULT + 5 s and its flight
+# used to end at T_FAULT + 7 s, where the loss now starts; the loss's flight is what the
+# loss's own test had (the fault, then 8 s of plant time).
+T_LOSS = T_FAULT + 7.0
+
+
+@pytest.fixture(scope="module")
+def clock_jumps_then_mocap_loss(tmp_path_factory):
+    """(flight record, truth) of that flight, or the failure text of the flight itself
+    (each test names its own fault when it reports it)."""
+    folder = tmp_path_factory.mktemp("clock_then_loss")
+    try:
+        return _fly(folder, ("--mocap-clock-jump", str(T_FAULT), str(-T_FAULT),
+                             "--mocap-clock-jump", str(T_FAULT + 3.0), "86400",
+                             "--mocap-outage", str(T_LOSS), "inf"), seconds=T_LOSS + 8.0)
+    except Exception:
+        return traceback.format_exc(limit=-3)
+
+
+def _flown(flight, fault: str):
+    if isinstance(flight, str):
+        raise AssertionError(f"the flight with {fault} failed before its checks:\n{flight}")
+    return flight
+
+
+@pytest.mark.timeout(180)
+def test_permanent_mocap_loss_lands_blind_and_disarms(clock_jumps_then_mocap_loss):
     """The mocap goes away for good while following: hold, then the autopilot's land;
     PX4 descends without a position; touch-down, disarm, and the service stays up."""
 
-    rec, truth = _fly(tmp_path, ("--mocap-outage", str(T_FAULT), "inf"),
-                      seconds=T_FAULT + 8.0)
+    rec, truth = _flown(clock_jumps_then_mocap_loss, "the permanent mocap loss")
     t0 = _clock_offset(truth, rec, 0.0)
-    tr = _transitions_after(rec, t0 + T_FAULT - 0.5)
+    tr = _transitions_after(rec, t0 + T_LOSS - 0.5)
     assert [x[1] for x in tr[:2]] == ["hold", "land"] and tr[1][3], tr
     assert rec.est_health[-1] == "lost"
-    descent, drift = _descent_and_drift(truth, T_FAULT)
+    descent, drift = _descent_and_drift(truth, T_LOSS)
     assert descent < 1.0 and drift < 1.5
     assert truth.landed[-1] and not truth.armed[-1]
-    down = truth.t[np.nonzero(~truth.armed & (truth.t > T_FAULT))[0][0]] - T_FAULT
-    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; permanent mocap loss: land after {tr[1][0] - t0 - T_FAULT:.3f} s, disarmed on the "
+    down = truth.t[np.nonzero(~truth.armed & (truth.t > T_LOSS))[0][0]] - T_LOSS
+    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; permanent mocap loss: land after {tr[1][0] - t0 - T_LOSS:.3f} s, disarmed on the "
           f"ground {down:.1f} s after the loss; max horizontal drift {drift:.2f} m; max "
           f"descent {descent:.2f} m/s")
 
 
-@pytest.mark.timeout(120)
-def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(tmp_path):
+@pytest.mark.timeout(180)
+def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(clock_jumps_then_mocap_loss):
     """Motive restarted (timestamps back to 0, frame numbers from 1) and later its host's
     clock stepped a day forward, while following: a clock step re-anchors the pose times on the arrival, so the
     flight goes on, no failsafe, no pose lost to either."""
     from fields.paper import radial_error
 
-    rec, truth = _fly(tmp_path, ("--mocap-clock-jump", str(T_FAULT), str(-T_FAULT),
-                                 "--mocap-clock-jump", str(T_FAULT + 3.0), "86400"),
-                      seconds=T_FAULT + 7.0)
+    rec, truth = _flown(clock_jumps_then_mocap_loss, "the mocap clock jumps")
     t0 = _clock_offset(truth, rec, 0.0)
-    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
+    # No failsafe before the mocap loss that ends this flight (its own test above).
+    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")
+          and e.t - t0 < T_LOSS]
     assert not fs, fs
     w = (rec.t - t0 > T_FAULT - 1.0) & (rec.t - t0 < T_FAULT + 5.0)
     assert set(rec.mode[w]) == {"follow"}
     # Not one frame was dropped as a duplicate: the estimate never went coasting (0.15 s).
     assert rec.est_age[w].max() < 0.15
+    # Counted over the whole flight (reported at the stop); the loss sends no frame.
     poses = [e.fields for e in rec.events if e.kind == "stop" and "poses" in e.fields][-1]["poses"]
     assert poses["duplicate"] + poses["out_of_order"] < 5, poses
     tw = (truth.t > T_FAULT - 1.0) & (truth.t < T_FAULT + 5.0)
     rad = radial_error(truth.position[tw])
-    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; mocap clock jumps: poses {poses}; radial max {np.abs(rad).max() * 1e3:.1f} mm, "
+    print(f"longest flight-log gap {_log_gap(rec, -math.inf, t0 + T_LOSS) * 1e3:.1f} ms; mocap clock jumps: poses {poses}; radial max {np.abs(rad).max() * 1e3:.1f} mm, "
           f"longest pose gap {rec.est_age[w].max() * 1e3:.0f} ms")
     assert np.abs(rad).max() < 0.03
 

@@ -23,6 +23,7 @@ from companion.config import config_from_dict
 from companion.lab.loopback import fleet
 from companion.lab.lockstep import LockstepSim
 from companion.flight.values import FlightMode
+from realtime import wait_for_mode
 
 RADIUS = 0.6  # m, zenoh.neighbour_radius
 AMPLITUDE = 2.0  # m/s, zenoh.neighbour_amplitude
@@ -117,14 +118,45 @@ def _hostile_and_valid_pushes_to_uav3(router_ep: str) -> None:
         gs.close()
 
 
+def _all_following(f, n: int, timeout: float = 60.0) -> None:
+    """Wait until each of uav1..uav<n> has logged its transition to FOLLOW, all alive."""
+    for i in range(1, n + 1):
+        wait_for_mode(f.folder / "flights", "follow", timeout, runs=f"uav{i}-*",
+                      alive=lambda: not f.dead())
+
+
+def _wait_near(f, dests, within: float, timeout: float) -> None:
+    """Wait until the plant's truth (flushed once a second) has vehicle k (sysid k + 1)
+    within `within` m (horizontally) of dests[k], every k at once; then return. The
+    timeout passing returns too: the test's own bound on the final positions decides."""
+    from companion.lab.demo import read_truth
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            last = [read_truth(f.truth, k + 1).position[-1] for k in range(len(dests))]
+        except (ValueError, IndexError, OSError):  # a row being written, or none yet
+            last = None
+        if last is not None and all(np.hypot(p[0] - d[0], p[1] - d[1]) < within
+                                    for p, d in zip(last, dests)):
+            return
+        assert not f.dead(), {n: f.log(n)[-1500:] for n in f.dead()}
+        time.sleep(0.5)
+
+
+DESTINATIONS = ((1.6, 1.6), (1.6, -0.6), (-0.8, 2.6))
+
+
 @pytest.mark.timeout(180)
 def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
     specs = list(CROSSING) + [destination((-0.8, 2.6, -0.5))]
     with fleet(tmp_path, specs, zenoh={"neighbour_radius": RADIUS,
                                        "neighbour_amplitude": AMPLITUDE}) as f:
-        time.sleep(13.0)
+        _all_following(f, 3)
         _hostile_and_valid_pushes_to_uav3(f.router)
-        time.sleep(10.0)
+        # uav1 and uav2 have crossed once both are at their destinations (the crossing
+        # point is on their way there); 0.2 m: inside the bound the end is held to below.
+        _wait_near(f, DESTINATIONS, 0.2, 20.0)
         assert not f.dead(), {n: f.log(n)[-1500:] for n in f.dead()}
         watch = subprocess.run([sys.executable, "-m", "companion", "fleet", "watch", "--once",
                                 "--connect", f.router], capture_output=True, text=True, timeout=30)
@@ -149,7 +181,7 @@ def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
     # Measured: 0.54 m on a 2-core machine with one core kept busy.
     assert closest >= RADIUS / 2
     # Each reached (near) its own destination before the stop.
-    for k, dest in enumerate(((1.6, 1.6), (1.6, -0.6), (-0.8, 2.6))):
+    for k, dest in enumerate(DESTINATIONS):
         i = np.nonzero(~tr[k].landed[:n])[0][-1]  # last airborne sample
         assert np.hypot(P[k][i, 0] - dest[0], P[k][i, 1] - dest[1]) < 0.35, (k, P[k][i])
 
@@ -163,7 +195,7 @@ def test_router_down_and_back_the_fleet_flies_on_and_reconnects(tmp_path):
 
     specs = [destination((0.6, 0.0, -0.5)), destination((0.6, 1.4, -0.5))]
     with fleet(tmp_path, specs) as f:
-        time.sleep(13.0)
+        _all_following(f, 2)
         router = f.procs["router"]
         router.kill()
         router.wait(10)
@@ -171,9 +203,19 @@ def test_router_down_and_back_the_fleet_flies_on_and_reconnects(tmp_path):
         f.procs["router"] = subprocess.Popen(
             [sys.executable, "-m", "companion", "router", "--listen", f.router],
             stdout=open(tmp_path / "router2.log", "w"), stderr=subprocess.STDOUT)
-        time.sleep(5.0)
         assert not [n for n in f.dead() if n != "router"]
-        gs = GroundStation(ZenohConfig(mode="client", connect=f.router))
+        # A ground station connects once the new router listens (its start-up: a
+        # process and its imports), then sees the vehicles reconnect.
+        deadline = time.monotonic() + 20.0
+        while True:
+            try:
+                gs = GroundStation(ZenohConfig(mode="client", connect=f.router))
+                break
+            except Exception:  # zenoh.ZError: nothing listening yet
+                assert f.procs["router"].poll() is None, (tmp_path / "router2.log").read_text()
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
         try:
             deadline = time.monotonic() + 20.0
             while time.monotonic() < deadline and sorted(gs.alive()) != ["uav1", "uav2"]:

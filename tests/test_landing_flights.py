@@ -79,16 +79,9 @@ def _check_landing(name: str, flights, truth_csv, t_asked: float, floor: float =
     assert lowest <= floor + GROUND_TOL  # never below the floor (GROUND_TOL: see there)
 
 
-@pytest.mark.timeout(150)
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
-def test_sigterm_lands_touches_down_and_disarms(tmp_path, autopilot):
-    # set_params: the service sets what it needs (ArduPilot's GUID_OPTIONS 8, ...).
-    with solo(tmp_path, {"link": {"set_params": True}}, ("--autopilot", autopilot)) as v:
-        code = _sigterm_in_hover(v)
-        time.sleep(0.5)
-    assert code == 0, (v.folder / "companion.log").read_text()[-2000:]
-    stop = [e for e in read_flight(next(v.flights.glob("uav1-*"))).events if e.kind == "stop"][0]
-    _check_landing(f"{autopilot} SIGTERM", v.flights, v.truth, stop.t)
+# SIGTERM in the hover, both profiles: tests/test_bringup.py
+# (test_sigterm_lands_touches_down_and_disarms), on the flight that checks the bring-up,
+# with _check_landing below.
 
 
 def _land_commanded(tmp_path, autopilot: str, plant_args: tuple) -> tuple[float, int]:

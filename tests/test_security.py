@@ -15,6 +15,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from companion.lab.demo import _clock_offset, free_port, read_truth
 from companion.adapters.flightlog import read_flight
 from companion.lab.loopback import solo
+from realtime import wait_for_mode
 
 _TCP_LISTEN = "0A"
 
@@ -77,7 +78,9 @@ def test_signed_flight_ignores_forged_commands_and_listens_only_where_configured
     with solo(tmp_path, {"link": {"signing_key": str(key_file)},
                          "zenoh": {"enabled": True, "listen": f"tcp/127.0.0.1:{zenoh_port}"}},
               ("--signing-key", key.hex())) as v:
-        time.sleep(12.0)  # following, on signed setpoints
+        # Following, on signed setpoints, and on the cycle.
+        wait_for_mode(v.flights, "follow", 60.0, alive=lambda: v.companion.poll() is None)
+        time.sleep(2.0)
         assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
         ports = open_ports(v.companion.pid)
         # Forced disarms at the autopilot's port, as an intruder on the network would.
