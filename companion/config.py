@@ -40,8 +40,8 @@ class VehicleConfig:
     inertia: tuple = opt((4.9e-3, 4.9e-3, 8.8e-3), "kg m^2", "FRD diagonal inertia")
     hover_thrust: float = opt(0.5, "1", "normalized thrust that hovers (prior of the online estimate)", gt=0, le=1)
     drag: float = opt(0.0, "1/s", "rotor drag: body x-y deceleration per m/s of airspeed (prior of the online estimate)", ge=0, le=2)
-    thrust_curve: str = opt("linear", "", "normalized thrust -> force: linear, or quadratic (force ~ u^2)",
-                            choices=("linear", "quadratic"))
+    thrust_curve: str = opt("auto", "", "normalized thrust -> force: linear, quadratic (force ~ u^2), or auto: linear until the flight's thrust changes tell them apart",
+                            choices=("auto", "linear", "quadratic"))
     max_thrust: float = opt(0.95, "1", "normalized thrust ceiling", gt=0, le=1)
     min_thrust: float = opt(0.08, "1", "normalized thrust floor in flight", ge=0, le=1)
     max_tilt_deg: float = opt(35.0, "deg", "tilt limit (vertical axis has priority)", gt=0, le=80)
@@ -64,12 +64,13 @@ class ControlConfig:
     kr: tuple = opt((8.0, 8.0, 4.0), "1/s", "attitude gain of the rate form (rad/s per rad)")
     feedforward: str = opt("full", "", "flatness feed-forward: full (reference acceleration led by the lag with jerk and snap, body rates), acceleration (the reference acceleration only), none (PD only)",
                            choices=("full", "acceleration", "none"), booleans=("full", "none"))
-    lead: float = opt(-1.0, "s", "feed-forward lead for the autopilot's lag in turning to our attitude (jerk and snap terms); < 0: by autopilot and setpoint form (PX4 attitude 0.18 s, others 0)", ge=-1, le=0.5)
+    lead: float = opt(-1.0, "s", "fixed feed-forward lead (a delay) for the autopilot's lag in turning to our attitude; < 0: the attitude response identified in flight, seeded from the autopilot's gains (companion.flight.response)", ge=-1, le=0.5)
     guidance: str = opt("estimate", "", "evaluate the field at the estimate, or at a virtual reference point",
                         choices=("estimate", "virtual"))
     virtual_leash: float = opt(0.3, "m", "virtual point: max distance it may run ahead of the vehicle", gt=0)
     hover_estimation: bool = opt(True, "", "estimate the hover thrust online")
     drag_estimation: bool = opt(True, "", "estimate the rotor drag online and compensate it")
+    wind_estimation: bool = opt(True, "", "estimate the horizontal force thrust and drag leave unexplained (wind) from the accelerometer, and compensate it")
     hover_noise: float = opt(0.036, "1/s", "hover-thrust process noise (random walk)", gt=0)
 
 

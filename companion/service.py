@@ -244,6 +244,12 @@ class CompanionService:
         problems = await preflight(self.link, self.flavour, cfg.link.set_params)
         if problems:
             raise ServiceError("preflight: " + "; ".join(problems))
+        # The attitude gains the owner tuned seed the attitude response (unread: a
+        # middling prior, left to the data).
+        gains = {name: await self.link.param_get(name) for name in self.flavour.attitude_gains}
+        self.core.set_autopilot(self.flavour, {k: v for k, v in gains.items() if v is not None})
+        log.info("attitude response prior: %s", "; ".join(
+            f"{m.axis} lag {m.lag * 1000:.0f} ms" for m in self.core.adapt.attitude.models))
         for msg_id, hz in STREAMS.items():
             self._spawn(self.link.set_message_interval(msg_id, hz))
         self._spawn(self._ensure_origin())
@@ -482,6 +488,9 @@ class CompanionService:
             self.bridge.publish_state(self._state(out.log))
         for tr in out.transitions:
             self._transition(tr)
+        for kind, text, data in out.notes:
+            log.info("%s", text)
+            self.flightlog.event(t, kind, text, **data)
         if t >= self._next_report:
             self._next_report = t + LOOP_REPORT_S
             figures = self.stats.report(t, 1.0 / self.cfg.control.rate_hz)
@@ -489,6 +498,15 @@ class CompanionService:
                 self.flightlog.event(t, "loop", "loop: cpu {cpu_pct:.1f} %, {rate_hz:.1f} Hz, "
                                      "jitter p99 {jitter_p99_ms:.2f} ms, pose to setpoint p99 "
                                      "{latency_p99_ms:.2f} ms".format(**figures), **figures)
+            track = core.tracking_report()
+            if track["ticks"]:
+                track["latency_p50_ms"] = (figures or {}).get("latency_p50_ms")
+                lag = track["lag_s"]
+                self.flightlog.event(
+                    t, "tracking", f"tracking: limit {track['limit']}; attitude lag "
+                    f"{lag['forward'] * 1000:.0f}/{lag['lateral'] * 1000:.0f} ms, wind "
+                    f"{track.get('wind_m_s2', 0.0):.2f} m/s^2 (gusts {track.get('gusts_m_s2', 0.0):.2f}), "
+                    f"saturated {track['saturated_pct']:.1f} %", **track)
         if self.notifier is not None:
             self.notifier.watchdog()
 
@@ -647,7 +665,8 @@ class CompanionService:
         self._state_seq += 1
         return VehicleState(self.cfg.vehicle.id, tick.t, e.position, e.velocity, e.q,
                             tick.mode.value, tick.field_version, e.health.value,
-                            self.link.telemetry.heartbeat_age, seq=self._state_seq)
+                            self.link.telemetry.heartbeat_age, seq=self._state_seq,
+                            model=self.core.model_summary())
 
     def _boot_ms(self, t: float) -> int:
         return int((t - self._boot) * 1000) & 0xFFFFFFFF

@@ -104,6 +104,9 @@ class CoreConfig:
     tuning: Tuning = Tuning()
     model: AirframeConfig | None = None
     seed: int = 0
+    # (name, value) set at boot over the profile's defaults, as an owner's tuning would
+    # be; names the profile does not have are ignored (a draw serves both profiles).
+    params: tuple = ()
     land_detector: bool = True  # False: a fault, the land detector never fires in flight
     prearm_delay: float = 0.0  # s after boot that the pre-arm checks fail (EKF initialising)
 
@@ -161,6 +164,11 @@ class AutopilotCore(abc.ABC):
         self._texts: list[StatusText] = []
         self.rejected_inputs = 0
         self._pose_kinds_refused: set[tuple] = set()
+        for name, value in self.cfg.params:
+            if name in self.params:
+                err = self.params.set(name, value)
+                if err is not None:
+                    raise ValueError(f"CoreConfig.params: {err}")
         self.apply_params()
 
     # ---- hooks for the profiles ----------------------------------------------------------

@@ -23,6 +23,8 @@ thrust curve parameter true +- 0.25
 mocap latency          4 .. 12 ms        exposure to arrival (a companion assumes 5 ms)
 mocap jitter           0.2 .. 2 ms       1 sigma
 gyro turn-on bias      0.003 rad/s       1 sigma per axis, with the IMU's default noise
+attitude gains         PX4 4 .. 9 1/s    MC_ROLL_P, MC_PITCH_P apart (an owner's tuning)
+                       AP 3 .. 9 1/s     ATC_ANG_RLL_P, ATC_ANG_PIT_P apart
 =====================  ================  ====================================================
 
 The air (air.AirCase) is chosen, not drawn: its wind's direction and its gusts' seed
@@ -61,6 +63,8 @@ class Ranges:
     mocap_latency: Range = (0.004, 0.012)
     mocap_jitter: Range = (0.0002, 0.002)
     gyro_bias_std: float = 0.003
+    px4_attitude_gain: Range = (4.0, 9.0)
+    ardupilot_attitude_gain: Range = (3.0, 9.0)
 
 
 @dataclass(frozen=True)
@@ -86,7 +90,8 @@ class VehicleDraw:
                 "true_hover_thrust": a.hover_thrust, "hover_error": c.tuning.hover_error,
                 "thrust_curve_error": c.tuning.thrust_curve_error,
                 "wind_ned": list(a.wind_ned), "turbulence_std": list(a.turbulence_std),
-                "mocap_latency_s": self.mocap_latency, "mocap_jitter_s": self.mocap_jitter}
+                "mocap_latency_s": self.mocap_latency, "mocap_jitter_s": self.mocap_jitter,
+                "params": dict(c.params)}
 
 
 def draw_vehicle(seed: int, ranges: Ranges = Ranges(), *, air: AirCase = STILL_AIR,
@@ -123,7 +128,13 @@ def draw_vehicle(seed: int, ranges: Ranges = Ranges(), *, air: AirCase = STILL_A
                     u(-ranges.thrust_curve_error, ranges.thrust_curve_error))
     base_core = core or CoreConfig()
     imu = dataclasses.replace(base_core.imu, gyro_bias_std=ranges.gyro_bias_std, gyro_bias=None)
-    core_cfg = dataclasses.replace(base_core, tuning=tuning, imu=imu, seed=r.getrandbits(31))
+    # The tuning from a stream of its own: the airframe drawn for a seed stays the same.
+    g = random.Random(f"vehicle {seed} tuning").uniform
+    gains = (("MC_ROLL_P", g(*ranges.px4_attitude_gain)), ("MC_PITCH_P", g(*ranges.px4_attitude_gain)),
+             ("ATC_ANG_RLL_P", g(*ranges.ardupilot_attitude_gain)),
+             ("ATC_ANG_PIT_P", g(*ranges.ardupilot_attitude_gain)))
+    core_cfg = dataclasses.replace(base_core, tuning=tuning, imu=imu, seed=r.getrandbits(31),
+                                   params=base_core.params + gains)
     return VehicleDraw(seed, airframe, core_cfg, u(*ranges.mocap_latency),
                        u(*ranges.mocap_jitter), direction)
 

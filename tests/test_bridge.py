@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 import zenoh
 
-from companion.adapters.bridge import (ActiveField, FieldDecision, Neighbour, VehicleBridge,
-                              VehicleState, neighbour_field, validate_field_update)
+from companion.adapters.bridge import (ActiveField, FieldDecision, MessageError, Neighbour,
+                                       VehicleBridge, VehicleState, neighbour_field,
+                                       validate_field_update)
 from companion.config import ZenohConfig
 from companion.ground.station import GroundStation, Unreachable
 from companion.adapters.zenoh_session import (ZenohSetupError, open_session, router_config,
@@ -370,3 +371,15 @@ def test_session_config_refuses_insecure_combinations(tmp_path):
     plain = session_config(ZenohConfig())
     assert plain["listen"]["endpoints"] == [] and not plain["scouting"]["multicast"]["enabled"]
     assert math.isinf(VehicleState.decode(VehicleState("a", 0, (0, 0, 0), (0, 0, 0)).encode()).link_age)
+
+
+def test_state_carries_what_the_vehicle_identified_and_rejects_a_hostile_model():
+    model = {"lag_forward_s": 0.15, "lag_lateral_s": 0.148, "wind_x_m_s2": 0.25}
+    back = VehicleState.decode(VehicleState("a", 0, (0, 0, 0), (0, 0, 0), model=model).encode())
+    assert back.model == model
+    for bad in ({"lag": "slow"}, {"lag": float("nan")}, {f"k{i}": 1.0 for i in range(33)},
+                {"x" * 40: 1.0}, [1.0]):
+        payload = json.loads(VehicleState("a", 0, (0, 0, 0), (0, 0, 0)).encode())
+        payload["model"] = bad
+        with pytest.raises(MessageError):
+            VehicleState.decode(json.dumps(payload).encode())

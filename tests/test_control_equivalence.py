@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.flight.control import FEEDFORWARD, Gains, SE3Controller, ThrustModel, VehicleModel
+from companion.flight.control import FEEDFORWARD, Gains, Lead, SE3Controller, ThrustModel, VehicleModel
 from companion.flight.values import Estimate, Health, Reference, SetpointForm
 from fields.rotation import euler_to_quat, quat_to_matrix, vee
 
@@ -25,16 +25,18 @@ class MatrixSE3:
     """The control law on numpy arrays, step by step."""
 
     def __init__(self, gains: Gains, vehicle: VehicleModel, thrust: ThrustModel,
-                 form: SetpointForm, feedforward: str, lead: float) -> None:
+                 form: SetpointForm, feedforward: str, lead: Lead) -> None:
         self.kx, self.kv, self.ki, self.kr = (np.array(k, dtype=float) for k in
                                               (gains.kx, gains.kv, gains.ki, gains.kr))
         self.limit = gains.integral_limit
         self.vehicle, self.thrust, self.form = vehicle, thrust, form
-        self.feedforward, self.lead = feedforward, lead
+        self.feedforward = feedforward
+        self.l1, self.l2 = np.array(lead.l1), np.array(lead.l2)
         self.integral = np.zeros(3)
         self.f_prev = vehicle.mass * vehicle.g
 
-    def update(self, est: Estimate, ref: Reference, hover: float, dt: float, drag: float) -> dict:
+    def update(self, est: Estimate, ref: Reference, hover: float, dt: float, drag: float,
+               external) -> dict:
         m, g = self.vehicle.mass, self.vehicle.g
         weight = m * g
         P, V = np.array(est.position), np.array(est.velocity)
@@ -43,13 +45,18 @@ class MatrixSE3:
         ex, ev = P - Pr, V - Vr
         # 1. commanded acceleration
         a_c = -self.kx * ex - self.kv * ev
+        c, s = math.cos(ref.yaw), math.sin(ref.yaw)
+        H = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])  # NED -> heading frame
+        l1, l2 = (self.l1, self.l2) if self.feedforward == "full" else (np.zeros(3), np.zeros(3))
         if self.feedforward != "none":
-            tau = self.lead if self.feedforward == "full" else 0.0
-            a_c = a_c + A + tau * J + 0.5 * tau ** 2 * S
+            a_c = a_c + A + H.T @ (l1 * (H @ J) + l2 * (H @ S))
         R = quat_to_matrix(est.q)
         b1, b2, b3 = R[:, 0], R[:, 1], R[:, 2]
-        if drag > 0.0:
-            a_c = a_c + drag * (b1 @ Vr) * b1 + drag * (b2 @ Vr) * b2
+        if drag > 0.0:  # the drag term led as the acceleration is, b1 forward, b2 lateral
+            a_c = (a_c + drag * (b1 @ (Vr + l1[0] * A + l2[0] * J)) * b1
+                   + drag * (b2 @ (Vr + l1[1] * A + l2[1] * J)) * b2)
+        rate = np.array([external[2], external[3], 0.0])
+        a_c = a_c - np.array([external[0], external[1], 0.0]) - H.T @ (l1 * np.array([1.0, 1.0, 0.0]) * (H @ rate))
         if self.ki.any():
             self.integral = np.clip(self.integral + ex * dt, -1e3, 1e3)
             a_c = a_c - np.clip(self.ki * self.integral, -self.limit, self.limit)
@@ -66,8 +73,7 @@ class MatrixSE3:
             saturated = True
         F[2] = fz
         # 3. desired attitude: b3 along F, the reference yaw (Z-Y-X)
-        c, s = math.cos(ref.yaw), math.sin(ref.yaw)
-        w = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) @ F
+        w = H @ F
         theta = math.atan2(w[0], w[2])
         phi = math.atan2(-w[1], math.hypot(w[0], w[2]))
         q_d = euler_to_quat(phi, theta, ref.yaw)
@@ -81,18 +87,20 @@ class MatrixSE3:
         nF = float(np.linalg.norm(F))
         w_d = np.zeros(3)
         if self.feedforward == "full" and nF >= 1e-6:
-            j_c = J + self.lead * S
+            lead = 0.5 * (self.l1[0] + self.l1[1])  # the body rates' lead
+            j_c = J + lead * S - np.array([external[2], external[3], 0.0])
             if drag > 0.0:
                 j_c = j_c + drag * (b1 @ A) * b1 + drag * (b2 @ A) * b2
             if not saturated:
                 dp, dv, da = (np.array(x) for x in ref.drift) if ref.drift is not None else (
                     np.zeros(3), np.zeros(3), np.zeros(3))
-                a_now = g * E3 - (self.f_prev / m) * b3 - drag * (b1 @ V) * b1 - drag * (b2 @ V) * b2
+                a_now = (g * E3 - (self.f_prev / m) * b3 - drag * (b1 @ V) * b1 - drag * (b2 @ V) * b2
+                         + np.array([external[0], external[1], 0.0]))
                 j_c = j_c + da - self.kx * (V - Vr - dp) - self.kv * (a_now - A - dv)
             n = F / nF
             Fd = -m * j_c
             nd = (Fd - n * (n @ Fd)) / nF
-            w_ref = quat_to_matrix(ref.q) @ (np.array(ref.body_rates) + self.lead * np.array(ref.body_accel))
+            w_ref = quat_to_matrix(ref.q) @ (np.array(ref.body_rates) + lead * np.array(ref.body_accel))
             w_d = R_d.T @ (np.cross(n, nd) + (w_ref @ n) * n)
         self.f_prev = f
         if self.form is SetpointForm.RATES:
@@ -132,7 +140,8 @@ def _case(rng, extreme: bool) -> tuple:
                    tuple(rng.normal(0, 0.5, 3).tolist()), Health.FRESH)
     hover = float(rng.uniform(0.3, 0.7))
     drag = 0.0 if rng.random() < 0.3 else float(rng.uniform(0.0, 0.4))
-    return est, ref, hover, drag
+    external = (0.0,) * 4 if rng.random() < 0.3 else tuple(rng.normal(0, 0.5, 4).tolist())
+    return est, ref, hover, drag, external
 
 
 CONFIGS = list(itertools.product(FEEDFORWARD, (SetpointForm.ATTITUDE, SetpointForm.RATES),
@@ -144,17 +153,20 @@ CONFIGS = list(itertools.product(FEEDFORWARD, (SetpointForm.ATTITUDE, SetpointFo
 def test_float_controller_is_the_matrix_law(feedforward, form, curve, integral):
     gains = Gains(ki=(0.4, 0.6, 0.9) if integral else (0.0, 0.0, 0.0))
     vehicle, thrust = VehicleModel(), ThrustModel(curve=curve)
-    lead = 0.18 if feedforward == "full" else 0.0
+    # Unlike per axis, as identified (companion.flight.response); none without full.
+    lead = (Lead((0.18, 0.12, 0.04), (0.012, -0.004, 0.001)) if feedforward == "full"
+            else Lead())
     fast = SE3Controller(gains, vehicle, thrust, form, feedforward, lead)
     slow = MatrixSE3(gains, vehicle, thrust, form, feedforward, lead)
     rng = np.random.default_rng(CONFIGS.index((feedforward, form, curve, integral)))
     saturated = 0
     for i in range(300):
-        est, ref, hover, drag = _case(rng, extreme=i % 3 == 0)
+        est, ref, hover, drag, external = _case(rng, extreme=i % 3 == 0)
         dt = 0.005
-        got = fast.update(est, ref, hover, dt, drag) if i % 2 else None
-        sp = got.setpoint if got is not None else fast.command(est, ref, hover, dt, drag)
-        want = slow.update(est, ref, hover, dt, drag)
+        got = fast.update(est, ref, hover, dt, drag, external) if i % 2 else None
+        sp = (got.setpoint if got is not None
+              else fast.command(est, ref, hover, dt, drag, external))
+        want = slow.update(est, ref, hover, dt, drag, external)
         np.testing.assert_allclose(sp.q, want["q"], rtol=0, atol=TOL)
         np.testing.assert_allclose(sp.body_rates, want["rates"], rtol=TOL, atol=TOL)
         assert sp.thrust == pytest.approx(want["thrust"], rel=TOL, abs=TOL)
@@ -171,7 +183,7 @@ def test_float_controller_is_the_matrix_law(feedforward, form, curve, integral):
 
 def test_reset_clears_the_integral_and_the_last_thrust():
     c = SE3Controller(Gains(ki=(1.0, 1.0, 1.0)), VehicleModel(), ThrustModel())
-    est, ref, hover, drag = _case(np.random.default_rng(3), extreme=False)
+    est, ref, hover, drag, _ = _case(np.random.default_rng(3), extreme=False)
     c.update(est, ref, hover, 0.01, drag)
     assert any(c.integral) and c._f_prev != VehicleModel().mass * VehicleModel().g
     c.reset()
@@ -183,7 +195,7 @@ def test_a_changed_reference_yaw_is_not_served_from_the_cache():
     """The controller keeps the trigonometry of the last reference yaw; a different
     yaw (or 0.0 after -0.0) must give the setpoint a fresh controller gives."""
     rng = np.random.default_rng(11)
-    est, ref, hover, drag = _case(rng, extreme=False)
+    est, ref, hover, drag, _ = _case(rng, extreme=False)
     c = SE3Controller(Gains(), VehicleModel(), ThrustModel())
     for yaw in (0.3, 0.3, -1.2, -0.0, 0.0, 0.0, 2.9, 0.3):
         r = dataclasses.replace(ref, yaw=yaw)

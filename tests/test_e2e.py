@@ -10,12 +10,15 @@ largest errors in the window 5 cm and 4 cm."""
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
 
 from companion.lab.demo import DemoOptions, read_truth, run_demo
 from companion.adapters.flightlog import read_flight
+from companion.flight.adaptation import LIMITS
+from companion.flight.response import LEAD_BOUNDS
 from fields.paper import CENTRE
 from realtime import RATE_FLOOR
 
@@ -58,6 +61,16 @@ def test_demo_flight_over_loopback(tmp_path, autopilot):
     assert {"follow", "land", "disarmed"} <= set(rec.mode)
     assert set(rec.field_version) == {1, 2}
     assert any(e.kind == "field_rejected" for e in rec.events)
+    # What it identified of the autopilot: both tilt axes of the attitude response
+    # settled, each tick's lead within its bounds, and what limits tracking reported.
+    settled = {e.fields["axis"] for e in rec.events if e.kind == "response"}
+    assert {"forward", "lateral"} <= settled, settled
+    for key in ("lead_forward", "lead_lateral"):
+        lead = np.asarray(rec.extra[key])
+        assert np.all((LEAD_BOUNDS[0][0] <= lead) & (lead <= LEAD_BOUNDS[0][1])), key
+    track = [e for e in rec.events if e.kind == "tracking"]
+    assert track and all(e.fields["limit"] in LIMITS
+                         and math.isfinite(e.fields["lag_s"]["forward"]) for e in track)
     from pymavlink import mavutil
 
     mlog = mavutil.mavlink_connection(str(rec.tlog_path))

@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -303,6 +303,9 @@ class VehicleState:
     link_age: float = math.inf
     stamp: float = 0.0
     seq: int = 0
+    # What the vehicle has identified of itself (name -> number, SI: the attitude and
+    # thrust lags, the drag, the hover thrust, the wind force); empty before flight.
+    model: dict = field(default_factory=dict)
 
     @property
     def speed(self) -> float:
@@ -313,7 +316,7 @@ class VehicleState:
                        "position": list(self.position), "velocity": list(self.velocity),
                        "q": list(self.q), "mode": self.mode, "field_version": self.field_version,
                        "health": self.health, "link_age": _finite_or_none(self.link_age),
-                       "seq": self.seq})
+                       "seq": self.seq, "model": self.model})
 
     @staticmethod
     def decode(payload: bytes) -> VehicleState:
@@ -329,9 +332,23 @@ class VehicleState:
                                 _str(d["health"], "state.health"),
                                 _num(d["link_age"], "state.link_age", inf_ok=True),
                                 _num(d["stamp"], "state.stamp"),
-                                int(_num(d.get("seq", 0), "state.seq")))
+                                int(_num(d.get("seq", 0), "state.seq")),
+                                _numbers(d.get("model", {}), "state.model"))
         except KeyError as exc:
             raise MessageError(f"state.{exc.args[0]}: required") from None
+
+
+def _numbers(value, where: str) -> dict:
+    """A flat object of finite numbers (at most 32 keys of at most 32 characters)."""
+    d = _obj(value, where)
+    if len(d) > 32:
+        raise MessageError(f"{where}: at most 32 entries")
+    out = {}
+    for k, v in d.items():
+        if len(k) > 32:
+            raise MessageError(f"{where}: key longer than 32 characters")
+        out[k] = _num(v, f"{where}.{k}")
+    return out
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,7 @@ from companion.config import LinkConfig
 from companion.flight.values import MocapPose, Vec3, VehicleTelemetry
 from fields.rotation import quat_to_euler
 
-__all__ = ["MavlinkLink", "LinkError", "HeartbeatTimeout", "LinkUrl", "LinkStats", "CommandResult", "parse_url",
+__all__ = ["MavlinkLink", "BootClock", "LinkError", "HeartbeatTimeout", "LinkUrl", "LinkStats", "CommandResult", "parse_url",
            "load_signing_key"]
 
 log = logging.getLogger("companion.link")
@@ -260,6 +260,31 @@ def _result_name(result: int) -> str:
     return entry.name if entry is not None else f"MAV_RESULT {result}"
 
 
+class BootClock:
+    """Maps the autopilot's ``time_boot_ms`` stamps onto the companion clock: the
+    offset is the least arrival-minus-stamp seen (the message that came fastest), let
+    to grow by DRIFT (two crystals part by up to 100 ppm); a stamp going back is a
+    reboot, and starts over. So a sample's time excludes the link's delay back to us,
+    which the attitude response must not count as the autopilot's."""
+
+    DRIFT = 1e-4  # s per s
+
+    def __init__(self) -> None:
+        self._offset: float | None = None
+        self._last = (0.0, 0.0)  # (stamp, arrival) of the last sample
+
+    def local(self, stamp: float, arrival: float) -> float:
+        """Companion time (s) of an autopilot stamp (s since its boot) that arrived then."""
+        off = arrival - stamp
+        last_stamp, last_arrival = self._last
+        if self._offset is None or stamp < last_stamp:
+            self._offset = off
+        else:
+            self._offset = min(self._offset + self.DRIFT * (arrival - last_arrival), off)
+        self._last = (stamp, arrival)
+        return stamp + self._offset
+
+
 class _Datagrams(asyncio.DatagramProtocol):
     def __init__(self, link: "MavlinkLink") -> None:
         self.link = link
@@ -300,6 +325,7 @@ class MavlinkLink:
         self._flavour: Flavour | None = None if cfg.autopilot == "auto" else flavour(cfg.autopilot)
         self._autopilot: int | None = None
         self._tel = VehicleTelemetry()
+        self._boot_clock = BootClock()
         self._last_heartbeat: float | None = None
         self._heartbeat_seen = asyncio.Event()
         self._stats = LinkStats()
@@ -547,7 +573,7 @@ class MavlinkLink:
     def _on_attitude_quaternion(self, msg, t: float) -> None:
         q = (msg.q1, msg.q2, msg.q3, msg.q4)
         if self._vector_ok(q):
-            self._update(t, q=q)
+            self._update(t, q=q, q_t=self._boot_clock.local(msg.time_boot_ms / 1000.0, t))
 
     def _on_highres_imu(self, msg, t: float) -> None:
         accel = (msg.xacc, msg.yacc, msg.zacc)

@@ -41,16 +41,15 @@ class Flavour:
     masks: dict  # SetpointForm -> type_mask
     required_params: dict  # name -> (value, why)
     angle_boost: bool = False  # the autopilot divides thrust by cos(current lean angle)
-    # Lag (s) between our attitude setpoint and the vehicle's attitude, per form. PX4
-    # uses no roll/pitch rate feed-forward with a quaternion target, so its attitude
-    # P loop (MC_ROLL_P 6.5: 0.15 s) plus rate loop and motors lag; with rate
-    # feed-forward (ArduPilot, or our own attitude loop in the rate form) the lag is
-    # the rate loop's alone, which its integrator removes. Measured in lockstep
-    # (radial bias against lead on the limit cycle).
-    leads: dict = dataclasses.field(default_factory=dict)
-
-    def lead(self, form: SetpointForm) -> float:
-        return self.leads.get(form, 0.0)
+    # Per SetpointForm: whether the autopilot's attitude loop takes our body rates as
+    # feed-forward. PX4 uses none with a quaternion target (type_mask 3: only the yaw
+    # rate); ArduPilot does (mask 0); in the rate form the attitude loop is ours, fed
+    # forward. It shapes the attitude response expected before any is measured
+    # (companion.flight.response.prior).
+    rate_feedforward: dict = dataclasses.field(default_factory=dict)
+    # The autopilot's attitude gains (1/s), forward (pitch) and lateral (roll) axes:
+    # read at preflight to seed the attitude response.
+    attitude_gains: tuple = ()
 
     def type_mask(self, form: SetpointForm) -> int:
         return self.masks[form]
@@ -99,7 +98,8 @@ PX4 = Flavour("px4", (6,), 6.0,
                # EKF2 fuses external vision only on the EKF2_EV_CTRL bits set (default 0: none):
                # 0 horizontal position, 1 vertical position, 3 yaw (params_external_vision.yaml).
                "EKF2_EV_CTRL": (11, "EKF2 must fuse the mocap position and yaw")},
-              leads={SetpointForm.ATTITUDE: 0.18})
+              rate_feedforward={SetpointForm.ATTITUDE: False, SetpointForm.RATES: True},
+              attitude_gains=("MC_PITCH_P", "MC_ROLL_P"))
 ARDUPILOT = Flavour("ardupilot", (4, 20), 20.0,
                     {SetpointForm.ATTITUDE: 0, SetpointForm.RATES: 128},
                     {"GUID_OPTIONS": (8, "bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate"),
@@ -112,7 +112,9 @@ ARDUPILOT = Flavour("ardupilot", (4, 20), 20.0,
                      "VISO_TYPE": ((1, 3), "ArduPilot must accept the mocap poses we forward"),
                      # EKF3 source set 1: 6 = ExternalNav for horizontal position.
                      "EK3_SRC1_POSXY": (6, "EKF3 must take horizontal position from the mocap")},
-                    angle_boost=True)
+                    angle_boost=True,
+                    rate_feedforward={SetpointForm.ATTITUDE: True, SetpointForm.RATES: True},
+                    attitude_gains=("ATC_ANG_PIT_P", "ATC_ANG_RLL_P"))
 
 
 def flavour(name_or_autopilot) -> Flavour:

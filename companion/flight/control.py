@@ -4,8 +4,8 @@ in NED, with the flatness feed-forward, producing SET_ATTITUDE_TARGET setpoints.
 Per tick, from the estimate and the reference (fields.flatness):
 
 1. commanded acceleration ``a_c = a_ref - kx e_x - kv e_v - ki int(e_x) + c v_ref,xy``
-   (a_ref only with feed-forward, led by the actuation lag with the reference jerk and
-   snap in full; the last term compensates rotor drag, companion.flight.drag);
+   (a_ref only with feed-forward, led for the actuation's response with the reference
+   jerk and snap in full, ``Lead``; the last term compensates rotor drag, companion.flight.drag);
 2. thrust vector ``F = m (g e3 - a_c)`` (the force the rotors must give along -b3, since
    ``m a = m g e3 - f R e3``), saturated with the vertical axis first: F_z is clamped to
    the thrust range, then the horizontal part shrinks to respect the tilt limit and the
@@ -32,13 +32,14 @@ The feed-forward is one of ``FEEDFORWARD``:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 from companion.flight.values import Estimate, Reference, Setpoint, SetpointForm, quick_init
 from fields.flatness import G0
 
-__all__ = ["Gains", "VehicleModel", "ThrustModel", "SE3Controller", "ControlOutput",
+__all__ = ["Gains", "VehicleModel", "ThrustModel", "SE3Controller", "ControlOutput", "Lead",
            "attitude_from_thrust_vector", "FEEDFORWARD"]
 
 FEEDFORWARD = ("full", "acceleration", "none")  # see the module's docstring
@@ -82,6 +83,23 @@ class ThrustModel:
         return weight * (r if self.curve == "linear" else r * r)
 
 
+@dataclass(frozen=True)
+class Lead:
+    """How the reference acceleration is led for the actuation's response: the command
+    is ``a + l1 j + l2 s`` per axis of the heading frame (reference yaw): forward,
+    lateral, vertical; l1 in s, l2 in s^2. It inverts, to second order, a response
+    ``G(s) = 1 + g1 s + g2 s^2`` from commanded to realised acceleration: ``l1 = -g1``,
+    ``l2 = g1^2 - g2`` (companion.flight.response identifies G online)."""
+
+    l1: tuple = (0.0, 0.0, 0.0)  # s
+    l2: tuple = (0.0, 0.0, 0.0)  # s^2
+
+    @staticmethod
+    def delay(tau: float) -> "Lead":
+        """The inverse of a pure delay tau (s) on every axis: a(t + tau) to second order."""
+        return Lead((tau,) * 3, (0.5 * tau * tau,) * 3)
+
+
 @quick_init
 @dataclass(frozen=True)
 class ControlOutput:
@@ -112,11 +130,12 @@ class SE3Controller:
 
     feedforward: one of FEEDFORWARD; True and False stand for ``full`` and ``none``.
     gains, vehicle and thrust are fixed at construction (their derived constants are
-    computed here once); lead and form may be changed between updates."""
+    computed here once); lead (a Lead, or a delay in s) and form may be changed between
+    updates."""
 
     def __init__(self, gains: Gains, vehicle: VehicleModel, thrust: ThrustModel,
                  form: SetpointForm = SetpointForm.ATTITUDE, feedforward: bool | str = "full",
-                 lead: float = 0.0) -> None:
+                 lead: "Lead | float" = 0.0) -> None:
         self.gains = gains
         self.vehicle = vehicle
         self.thrust = thrust
@@ -128,7 +147,7 @@ class SE3Controller:
         self.feedforward = feedforward
         self._ff_accel = feedforward != "none"
         self._ff_full = feedforward == "full"
-        self.lead = lead  # s
+        self.lead = lead
         self._kx3, self._kv3, self._ki3, self._kr3 = (tuple(float(x) for x in k) for k in
                                                       (gains.kx, gains.kv, gains.ki, gains.kr))
         self._integrate = any(k != 0.0 for k in self._ki3)
@@ -141,27 +160,54 @@ class SE3Controller:
         self.integral = _Z3  # position integral (m s), NED
         self._f_prev = vehicle.mass * vehicle.g  # N, last collective thrust commanded
 
+    @property
+    def lead(self) -> Lead:
+        return self._lead
+
+    @lead.setter
+    def lead(self, lead: "Lead | float") -> None:
+        lead = lead if isinstance(lead, Lead) else Lead.delay(float(lead))
+        self._lead = lead
+        self._l1, self._l2 = tuple(map(float, lead.l1)), tuple(map(float, lead.l2))
+        # The body rates turn with the horizontal tilt: led by its mean first-order lead.
+        self._rate_lead = 0.5 * (self._l1[0] + self._l1[1])
+
+    def set_thrust_curve(self, curve: str) -> None:
+        """The thrust model's curve (ThrustModel.curve), from now on."""
+        self.thrust = dataclasses.replace(self.thrust, curve=curve)
+        self._linear = curve == "linear"
+
+    def set_attitude_gain(self, kr: tuple) -> None:
+        """The rate form's attitude gain (rad/s per rad, roll pitch yaw), from now on."""
+        self._kr3 = tuple(float(x) for x in kr)
+
+    @property
+    def attitude_gain(self) -> tuple:
+        return self._kr3
+
     def reset(self) -> None:
         self.integral = _Z3
         self._f_prev = self.vehicle.mass * self.vehicle.g
 
     def update(self, est: Estimate, ref: Reference, hover: float, dt: float,
-               drag: float = 0.0) -> ControlOutput:
+               drag: float = 0.0, external: tuple = (0.0, 0.0, 0.0, 0.0)) -> ControlOutput:
         """drag: rotor-drag coefficient (1/s, body x-y; companion.flight.drag), compensated at
-        the reference velocity."""
-        sp, F0, F1, F2, n_F = self._control(est, ref, hover, dt, drag)
+        the reference velocity; external: the horizontal acceleration neither thrust nor
+        drag explain (companion.flight.wind), countered: (x, y) m/s^2 NED and its rate
+        (dx/dt, dy/dt) m/s^3, which the body-rate feed-forward turns with."""
+        sp, F0, F1, F2, n_F = self._control(est, ref, hover, dt, drag, external)
         m, g = self.vehicle.mass, self.vehicle.g
         return ControlOutput(sp, (-F0 / m, -F1 / m, g - F2 / m),
                              math.acos(min(1.0, F2 / max(n_F, 1e-9))))
 
     def command(self, est: Estimate, ref: Reference, hover: float, dt: float,
-                drag: float = 0.0) -> Setpoint:
+                drag: float = 0.0, external: tuple = (0.0, 0.0, 0.0, 0.0)) -> Setpoint:
         """The setpoint of :meth:`update` alone (the control tick's call: the commanded
         acceleration and tilt are not built)."""
-        return self._control(est, ref, hover, dt, drag)[0]
+        return self._control(est, ref, hover, dt, drag, external)[0]
 
     def _control(self, est: Estimate, ref: Reference, hover: float, dt: float,
-                 drag: float) -> tuple:
+                 drag: float, external: tuple) -> tuple:
         """(setpoint, F_x, F_y, F_z, |F|) with F the saturated thrust vector (N, NED).
 
         Written out on plain float locals, without small function calls or loops: this runs every
@@ -180,15 +226,29 @@ class SE3Controller:
         a1 = -kx1 * ex1 - kv1 * ev1
         a2 = -kx2 * ex2 - kv2 * ev2
         A, J, S = ref.acceleration, ref.jerk, ref.snap
+        yaw = ref.yaw
+        yt = self._yaw_trig
+        if yaw is not yt[0] and (yaw != yt[0] or yaw == 0.0):  # 0.0 and -0.0: recompute
+            yt = self._yaw_trig = (yaw, math.cos(yaw), math.sin(yaw),
+                                   math.cos(0.5 * yaw), math.sin(0.5 * yaw))
+        _, c, s, cy, sy = yt
         if self._ff_accel:
-            # Lead by the actuation lag: the thrust vector commanded now is realised
-            # about `lead` s later (attitude loop, motor lag), so command the reference
-            # acceleration of then, from the jerk and snap the flatness chain provides.
-            tau = self.lead if self._ff_full else 0.0
-            h = 0.5 * tau * tau
-            a0 += A[0] + tau * J[0] + h * S[0]
-            a1 += A[1] + tau * J[1] + h * S[1]
-            a2 += A[2] + tau * J[2] + h * S[2]
+            a0 += A[0]
+            a1 += A[1]
+            a2 += A[2]
+        (p0, p1, p2), (h0, h1, h2) = (self._l1, self._l2) if self._ff_full else (_Z3, _Z3)
+        if self._ff_full:
+            # Lead for the actuation's response: the thrust vector commanded now is
+            # realised through the autopilot's attitude loop and the motors, so command
+            # what inverts that response (Lead), from the jerk and snap the flatness
+            # chain provides, per axis of the heading frame (roll and pitch are tuned
+            # apart).
+            jf, jl = c * J[0] + s * J[1], c * J[1] - s * J[0]
+            sf, sl = c * S[0] + s * S[1], c * S[1] - s * S[0]
+            uf, ul = p0 * jf + h0 * sf, p1 * jl + h1 * sl
+            a0 += c * uf - s * ul
+            a1 += s * uf + c * ul
+            a2 += p2 * J[2] + h2 * S[2]
         # R from q (fields.rotation.quat_to_matrix's formula), each product once.
         qw, qx, qy, qz = est.q
         xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
@@ -197,11 +257,22 @@ class SE3Controller:
         r10, r11, r12 = 2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)
         r20, r21, r22 = 2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)
         if drag > 0.0:
-            c1 = drag * (r00 * Vr[0] + r10 * Vr[1] + r20 * Vr[2])  # b1 . v_ref
-            c2 = drag * (r01 * Vr[0] + r11 * Vr[1] + r21 * Vr[2])  # b2 . v_ref
+            # drag (b1 . v_ref) b1 + drag (b2 . v_ref) b2; the force it answers turns
+            # with the field as the reference acceleration does, so it is led alike
+            # (its derivatives drag a_ref, drag j_ref; b1 ~ forward, b2 ~ lateral).
+            u0, u1, u2 = Vr[0] + p0 * A[0] + h0 * J[0], Vr[1] + p0 * A[1] + h0 * J[1], Vr[2] + p0 * A[2] + h0 * J[2]
+            c1 = drag * (r00 * u0 + r10 * u1 + r20 * u2)
+            u0, u1, u2 = Vr[0] + p1 * A[0] + h1 * J[0], Vr[1] + p1 * A[1] + h1 * J[1], Vr[2] + p1 * A[2] + h1 * J[2]
+            c2 = drag * (r01 * u0 + r11 * u1 + r21 * u2)
             a0 += c1 * r00 + c2 * r01
             a1 += c1 * r10 + c2 * r11
             a2 += c1 * r20 + c2 * r21
+        # The external force countered, led as the reference is (its rate: the gusts
+        # reach the vehicle through the same response).
+        ef, el = c * external[2] + s * external[3], c * external[3] - s * external[2]
+        ef, el = p0 * ef, p1 * el
+        a0 -= external[0] + c * ef - s * el
+        a1 -= external[1] + s * ef + c * el
         if self._integrate:
             lim = self.gains.integral_limit
             i0, i1, i2 = self.integral
@@ -239,12 +310,6 @@ class SE3Controller:
         F2 = fz
         # Desired attitude: b3_d along F with the reference yaw, Z-Y-X (q_d from the
         # Euler angles, as fields.rotation.euler_to_quat_parts).
-        yaw = ref.yaw
-        yt = self._yaw_trig
-        if yaw is not yt[0] and (yaw != yt[0] or yaw == 0.0):  # 0.0 and -0.0: recompute
-            yt = self._yaw_trig = (yaw, math.cos(yaw), math.sin(yaw),
-                                   math.cos(0.5 * yaw), math.sin(0.5 * yaw))
-        _, c, s, cy, sy = yt
         w1 = c * F0 + s * F1  # Rz(-yaw) F
         w2 = -s * F0 + c * F1
         theta = math.atan2(w1, F2)
@@ -287,8 +352,9 @@ class SE3Controller:
             # reference's own drift where it is re-evaluated at the estimate; the tilt
             # rate of ``n = F/|F|`` is ``n x dn/dt`` and the rotation about ``n`` (yaw)
             # is the reference's.
-            lead = self.lead
-            j0, j1, j2 = J[0] + lead * S[0], J[1] + lead * S[1], J[2] + lead * S[2]
+            lead = self._rate_lead
+            j0, j1, j2 = (J[0] + lead * S[0] - external[2], J[1] + lead * S[1] - external[3],
+                          J[2] + lead * S[2])
             if drag > 0.0:  # the drag compensation turns too
                 c1 = drag * (r00 * A[0] + r10 * A[1] + r20 * A[2])
                 c2 = drag * (r01 * A[0] + r11 * A[1] + r21 * A[2])
@@ -302,8 +368,8 @@ class SE3Controller:
                 dp, dv, da = ref.drift if ref.drift is not None else (_Z3, _Z3, _Z3)
                 # The estimate's acceleration under the last thrust, then d/dt of e_x,
                 # e_v and a_ref along the vehicle's actual motion.
-                an0 = 0.0 - k * r02 - c1 * r00 - c2 * r01
-                an1 = 0.0 - k * r12 - c1 * r10 - c2 * r11
+                an0 = external[0] - k * r02 - c1 * r00 - c2 * r01
+                an1 = external[1] - k * r12 - c1 * r10 - c2 * r11
                 an2 = g - k * r22 - c1 * r20 - c2 * r21
                 j0 += (da[0] - kx0 * (ev0 - dp[0]) - kv0 * (an0 - A[0] - dv[0]))
                 j1 += (da[1] - kx1 * (ev1 - dp[1]) - kv1 * (an1 - A[1] - dv[1]))

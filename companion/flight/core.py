@@ -14,14 +14,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from companion.config import Config
+from companion.flight.adaptation import Adaptation
 from companion.flight.control import Gains, SE3Controller, ThrustModel, VehicleModel
 from companion.flight.estimator import Estimator, EstimatorParams, PoseVerdict
 from companion.flight.guidance import (FieldGuidance, blend_references, hold_reference,
                                 trajectory_reference)
 from companion.flight.drag import DragEstimator
-from companion.flight.hover import HoverThrustEstimator
+from companion.flight.hover import HoverThrustEstimator, ThrustCurveChoice
 from companion.flight.supervisor import FLYING, Action, Supervisor
 from companion.flight.touchdown import Touchdown
+from companion.flight.wind import ExternalForce
 from companion.flight.trajectory import Polynomial, entry, rest_to_rest
 from companion.flight.values import (Estimate, FlightMode, Health, MocapPose, Reference, Setpoint,
                               SetpointForm, TickLog, VehicleTelemetry)
@@ -48,6 +50,7 @@ class TickOutput:
     actions: list
     log: TickLog
     transitions: list = field(default_factory=list)
+    notes: tuple = ()  # (kind, text, JSON-ready fields) for the flight log
 
 
 def limits_of(cfg: Config) -> Limits:
@@ -68,13 +71,19 @@ class FlightCore:
             mass=v.mass, sigma_position=e.sigma_position, sigma_attitude=e.sigma_attitude,
             accel_noise=e.accel_noise, rate_noise=e.rate_noise, gate_chi2=e.gate_chi2,
             coast_after=e.coast_after, lost_after=e.lost_after, lost_sigma=e.lost_sigma))
-        self.hover = HoverThrustEstimator(v.hover_thrust, v.thrust_curve, c.hover_noise)
+        curve = "linear" if v.thrust_curve == "auto" else v.thrust_curve
+        self.hover = (ThrustCurveChoice(v.hover_thrust, c.hover_noise, curve) if v.thrust_curve == "auto"
+                      else HoverThrustEstimator(v.hover_thrust, curve, c.hover_noise))
         self.drag = DragEstimator(prior=v.drag)
+        self.estimator.drag = v.drag
+        self.wind = ExternalForce()
+        self._notes: list = []
         self.controller = SE3Controller(
             Gains(c.kx, c.kv, c.ki, c.kr),
             VehicleModel(v.mass, math.radians(v.max_tilt_deg), v.max_rate),
-            ThrustModel(v.thrust_curve, v.min_thrust, v.max_thrust),
+            ThrustModel(curve, v.min_thrust, v.max_thrust),
             SetpointForm(c.form), c.feedforward, max(c.lead, 0.0))
+        self.adapt = Adaptation(cfg, self.controller)
         f = cfg.failsafe
         self.supervisor = Supervisor(f.geofence_min, f.geofence_max, f.hold_on_coast,
                                      f.land_on_lost, cfg.link.heartbeat_timeout)
@@ -96,11 +105,11 @@ class FlightCore:
         self._blend: tuple | None = None  # (guidance of the previous field, start time)
         self._phase: FlightMode | None = None
 
-    def set_autopilot(self, flavour) -> None:
-        """The autopilot is known (configured, or from its HEARTBEAT): take its lag as
-        the controller's lead unless the configuration fixes one."""
-        if self.cfg.control.lead < 0:
-            self.controller.lead = flavour.lead(self.controller.form)
+    def set_autopilot(self, flavour, params: dict | None = None) -> None:
+        """The autopilot is known (configured, or from its HEARTBEAT), with the values of
+        its ``flavour.attitude_gains`` parameters where they were read (name -> value):
+        what the adaptation starts from (companion.flight.adaptation)."""
+        self.adapt.set_autopilot(flavour, params)
 
     # -- inputs ------------------------------------------------------------------------
     def on_pose(self, pose: MocapPose) -> str:
@@ -114,25 +123,45 @@ class FlightCore:
         self.estimator.set_on_ground(tel.landed or self.touchdown.t is not None)
         if tel.body_rates is not None:
             self.estimator.add_rates(tel.rates_t, tel.body_rates)  # once per ATTITUDE
+        self.adapt.on_telemetry(tel)
 
     def on_imu(self, t: float, accel_body) -> None:
-        """Specific force (m/s^2, FRD) from the autopilot's IMU: feeds the hover-thrust
-        estimate while flying with an unsaturated command."""
+        """Specific force (m/s^2, FRD) from the autopilot's IMU: the thrust path's
+        response, and, flying with an unsaturated command off the ground, the hover
+        thrust (and curve), the drag and the wind's push."""
+        self.adapt.on_specific_force(t, accel_body)
         sp = self.last_setpoint
-        if (sp is None or sp.saturated or not self.cfg.control.hover_estimation
-                or self.supervisor.mode not in FLYING or self.telemetry.landed
+        c = self.cfg.control
+        if (sp is None or self.supervisor.mode not in FLYING or self.telemetry.landed
                 or self.touchdown.t is not None):
+            self.wind.decay(0.01)  # on the ground: no wind force on a vehicle held there
+            self.estimator.external = self.wind.value
             return
+        if sp.saturated:
+            return  # the real thrust is not the commanded one
         est = self.estimator.estimate(t)
         if self.supervisor.mode is FlightMode.LAND and (
                 (self.ground_z is not None and est.position[2] > self.ground_z - LAST_DECIMETRE)
                 or (self.trajectory is not None and t > self.trajectory.t_end)):
             return  # the ground (here, or any moment now), not the model, carries weight
         R = quat_to_matrix(est.q)
-        a_z = float(R[2] @ np.asarray(accel_body, dtype=float)) + G0
-        self.hover.update(0.01, sp.thrust, float(R[2, 2]), a_z)
-        if self.cfg.control.drag_estimation:
-            self.drag.update(0.01, R.T @ np.asarray(est.velocity), accel_body)
+        if c.hover_estimation:
+            a_z = float(R[2] @ np.asarray(accel_body, dtype=float)) + G0
+            self.hover.update(0.01, sp.thrust, float(R[2, 2]), a_z)
+            chosen = getattr(self.hover, "curve", None)
+            if chosen is not None and chosen != self.controller.thrust.curve:
+                self.controller.set_thrust_curve(chosen)
+                self._notes.append(("thrust_curve", f"thrust curve: {chosen}, from "
+                                    f"{self.hover.weighed} samples away from hover",
+                                    {"curve": chosen, "samples": self.hover.weighed,
+                                     "evidence": self.hover.evidence}))
+        v_body = R.T @ np.asarray(est.velocity)
+        if c.drag_estimation:
+            self.drag.update(0.01, v_body, accel_body)
+            self.estimator.drag = self.drag.value
+        if c.wind_estimation:
+            self.wind.update(0.01, R, accel_body, sp.thrust_n / self.mass, v_body, self.drag.value)
+            self.estimator.external = self.wind.value
 
     def command(self, t: float, name: str) -> tuple[bool, str]:
         if name in ("arm", "takeoff", "follow"):
@@ -167,14 +196,17 @@ class FlightCore:
         mode = sup.mode
         ref = self._reference(t, est, dt)
         hover, drag = self.hover.value, self.drag.value
+        controlled = None  # the controller's setpoint, if it made this tick's
         if sup.autopilot_landing or mode is _CONNECTING:
             sp = None  # the autopilot is in charge: our setpoints would not be trusted
         elif mode is _LAND and self.touchdown.t is not None and tel.armed:
             sp = self._spool_down(t, est)
         elif mode in FLYING and ref is not None and tel.armed:
-            sp = self.controller.command(est, ref, hover, dt, drag)
+            sp = controlled = self.controller.command(est, ref, hover, dt, drag,
+                                                      self.wind.feedforward)
         else:
             sp = self._idle(est)
+        self.adapt.command(t, None if tel.landed else controlled, ref, self.wind.value)
         if not tel.armed:
             self.estimator.set_thrust(t, 0.0)
         elif sp is not None:
@@ -182,12 +214,30 @@ class FlightCore:
         else:  # the autopilot flies (its land): its thrust is about the weight, not our last
             self.estimator.set_thrust(t, self.mass * G0)
         self.last_setpoint = sp
+        lead = self.controller.lead.l1
         log = TickLog(t, mode, self.field_version, est, ref, sp,
-                      {"hover_thrust": hover, "drag": drag})
+                      {"hover_thrust": hover, "drag": drag, "wind_x": self.wind.value[0],
+                       "wind_y": self.wind.value[1], "lead_forward": lead[0],
+                       "lead_lateral": lead[1], "lead_vertical": lead[2]})
         # Every transition since the last tick's: a command between ticks changes the
         # mode too, and its transition is reported with the next tick.
         done, self._reported = self._reported, len(sup.transitions)
-        return TickOutput(sp, actions, log, sup.transitions[done:])
+        notes = ()
+        if self._notes or self.adapt.notes:
+            notes = tuple(self._notes) + self.adapt.take_notes()
+            self._notes = []
+        return TickOutput(sp, actions, log, sup.transitions[done:], notes)
+
+    def model_summary(self) -> dict:
+        """What is identified of the vehicle now (name -> number, SI), for the state topic."""
+        wx, wy = self.wind.value
+        return {**self.adapt.summary(), "drag_1_s": self.drag.value,
+                "hover_thrust": self.hover.value, "wind_x_m_s2": wx, "wind_y_m_s2": wy}
+
+    def tracking_report(self) -> dict:
+        """What limits tracking now (companion.flight.adaptation.Adaptation.report), with
+        the drag and hover-thrust estimates beside it."""
+        return {**self.adapt.report(), "drag_1_s": self.drag.value, "hover_thrust": self.hover.value}
 
     # -- phases ------------------------------------------------------------------------
     def _phase_logic(self, t: float, est: Estimate, actions: list) -> None:

@@ -203,6 +203,15 @@ class Estimator:
         self._rates: deque[tuple[float, tuple]] = deque(maxlen=256)  # not yet fused
         self._rejected: deque[tuple[float, tuple]] = deque(maxlen=64)  # consecutive outliers
         self.on_ground = False
+        # Rotor drag (1/s, body x-y; companion.flight.drag): in the motion model, or a
+        # vehicle tilted against its drag would be predicted to speed up, and the
+        # velocity estimate run ahead of the truth by as much as the mocap lets it
+        # (measured: 7 mm inside the limit cycle at 1.4 m/s with 0.37 1/s). Known input:
+        # its 0.2 % per tick on the velocity Jacobian is left out of F.
+        self.drag = 0.0
+        # The horizontal external acceleration (m/s^2, NED x y; companion.flight.wind),
+        # for the same reason: a vehicle leaning into the wind is not speeding up.
+        self.external = (0.0, 0.0)
         self.counts = {k: 0 for k in ("fused", "duplicate", "out_of_order", "invalid",
                                       "not_tracked", "outlier", "reset", "rates")}
         # The two measurements (H, R and the arrays of their update), built once.
@@ -398,6 +407,17 @@ class Estimator:
         k2 = -k * 2
         a0, a1 = k2 * (qx * qz + qw * qy), k2 * (qy * qz - qw * qx)
         a2 = self._g - k * (1 - 2 * (qx * qx + qy * qy))
+        c = self.drag
+        if c > 0.0:  # - c (v - b3 (b3 . v)): the body x-y part of the velocity
+            b0, b1, b2 = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)
+            v0, v1, v2 = v
+            bv = b0 * v0 + b1 * v1 + b2 * v2
+            a0 -= c * (v0 - b0 * bv)
+            a1 -= c * (v1 - b1 * bv)
+            a2 -= c * (v2 - b2 * bv)
+        e = self.external
+        a0 += e[0]
+        a1 += e[1]
         if self.on_ground:
             if a2 >= 0.0:
                 # Thrust below the weight on the ground: the contact holds the vehicle

@@ -161,6 +161,7 @@ class VehicleTelemetry:
     body_rates: Vec3 | None = None  # ATTITUDE rollspeed.. (rad/s, FRD)
     rates_t: float = 0.0  # arrival time of those body rates (t is any message's)
     q: Quat | None = None  # ATTITUDE_QUATERNION
+    q_t: float = 0.0  # when the autopilot sampled that attitude (companion clock)
     accel_body: Vec3 | None = None  # HIGHRES_IMU specific force (m/s^2, FRD)
     position: Vec3 | None = None  # LOCAL_POSITION_NED (m)
     velocity: Vec3 | None = None

@@ -75,7 +75,9 @@ class LockstepSim:
         self.core = FlightCore(cfg, field_)
         self.plant = plant or Vehicle(profile=profile, position=tuple(start))
         self.flavour = flavour(profile)
-        self.core.set_autopilot(self.flavour)
+        # As the service's preflight reads them from the autopilot.
+        self.core.set_autopilot(self.flavour, {n: self.plant.params[n] for n in
+                                               self.flavour.attitude_gains if n in self.plant.params})
         # What the service's preflight sets on the autopilot (e.g. ArduPilot's GUID_OPTIONS
         # 8, thrust as thrust): a range keeps the plant's value if inside, else its low end.
         for name, (want, _) in self.flavour.required_params.items():
@@ -121,7 +123,7 @@ class LockstepSim:
         st = tel.status
         return VehicleTelemetry(t=t, armed=st.armed, in_offboard=self.flavour.in_offboard(st.custom_mode),
                                 landed=st.landed_state == LandedState.ON_GROUND, mode_name=st.mode_name,
-                                body_rates=tuple(tel.estimate.rates), rates_t=t, q=tuple(tel.estimate.q),
+                                body_rates=tuple(tel.estimate.rates), rates_t=t, q=tuple(tel.estimate.q), q_t=t,
                                 heartbeat_age=0.0)
 
     def _act(self, action: str) -> None:
