@@ -27,6 +27,14 @@ from realtime import wait_for_mode
 
 RADIUS = 0.6  # m, zenoh.neighbour_radius
 AMPLITUDE = 2.0  # m/s, zenoh.neighbour_amplitude
+# A router, one plant stepping every vehicle and a service per vehicle, in real time
+# beside the other lane's flights: on a busy 2-core machine all of them were measured
+# stalled 0.3 s at once (the three services noticed their mocap coasting in the same
+# millisecond, at 0.30 s of age), which the default coasting threshold (0.15 s) turns
+# into a hold. What these
+# tests show is the fleet's (separation, the neighbours' fields, zenoh out of the control
+# path); coasting is the fault tests' (test_faults.py), so here it starts at 0.4 s.
+FLEET_CONFIG = {"estimator": {"coast_after": 0.4, "lost_after": 0.8}}
 
 
 def destination(at) -> dict:
@@ -151,7 +159,8 @@ DESTINATIONS = ((1.6, 1.6), (1.6, -0.6), (-0.8, 2.6))
 def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
     specs = list(CROSSING) + [destination((-0.8, 2.6, -0.5))]
     with fleet(tmp_path, specs, zenoh={"neighbour_radius": RADIUS,
-                                       "neighbour_amplitude": AMPLITUDE}) as f:
+                                       "neighbour_amplitude": AMPLITUDE},
+               config=FLEET_CONFIG) as f:
         _all_following(f, 3)
         _hostile_and_valid_pushes_to_uav3(f.router)
         # uav1 and uav2 have crossed once both are at their destinations (the crossing
@@ -194,7 +203,7 @@ def test_router_down_and_back_the_fleet_flies_on_and_reconnects(tmp_path):
     from companion.ground.station import GroundStation
 
     specs = [destination((0.6, 0.0, -0.5)), destination((0.6, 1.4, -0.5))]
-    with fleet(tmp_path, specs) as f:
+    with fleet(tmp_path, specs, config=FLEET_CONFIG) as f:
         _all_following(f, 2)
         router = f.procs["router"]
         router.kill()
