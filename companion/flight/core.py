@@ -148,8 +148,8 @@ class FlightCore:
         if c.hover_estimation:
             a_z = float(R[2] @ np.asarray(accel_body, dtype=float)) + G0
             self.hover.update(0.01, sp.thrust, float(R[2, 2]), a_z)
-            chosen = getattr(self.hover, "curve", None)
-            if chosen is not None and chosen != self.controller.thrust.curve:
+            chosen = self.hover.curve  # a ThrustCurveChoice's may change; a fixed one never
+            if chosen != self.controller.thrust.curve:
                 self.controller.set_thrust_curve(chosen)
                 self._notes.append(("thrust_curve", f"thrust curve: {chosen}, from "
                                     f"{self.hover.weighed} samples away from hover",

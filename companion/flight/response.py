@@ -349,8 +349,12 @@ class AttitudeResponse(ResponseFit):
             super().command(t, None, False)
             return
         w, x, y, z = q
-        yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-        self._yaw_cs = (math.cos(yaw), math.sin(yaw))
+        # The heading's cosine and sine: body x (R's first column) in the horizontal
+        # plane, without trigonometry (this runs every tick).
+        hx, hy = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + w * z)
+        n = math.hypot(hx, hy)
+        if n > 1e-9:  # else pointing straight up or down: the last heading stays
+            self._yaw_cs = (hx / n, hy / n)
         super().command(t, self._tilt(q), learn)
 
     def measure(self, t: float, q) -> bool:
