@@ -6,6 +6,7 @@ import asyncio
 import dataclasses
 import math
 import os
+import random
 import socket
 import struct
 import time
@@ -19,6 +20,7 @@ from companion.config import LinkConfig
 from companion.adapters.link import HeartbeatTimeout, LinkError, LinkUrl, MavlinkLink, load_signing_key, parse_url
 from companion.adapters.preflight import preflight
 from companion.flight.values import MocapPose
+from fields.rotation import quat_to_euler
 from conftest import free_udp_port, plant_in_thread
 from sitl_plant.runner import PlantConfig
 
@@ -490,3 +492,215 @@ async def _tcp_session() -> None:
     finally:
         server.close()
         await server.wait_closed()
+
+
+# ---- the codec against pymavlink's -------------------------------------------------------------
+_INT_BITS = {"int8_t": (8, True), "uint8_t": (8, False), "int16_t": (16, True),
+             "uint16_t": (16, False), "int32_t": (32, True), "uint32_t": (32, False),
+             "int64_t": (64, True), "uint64_t": (64, False)}
+
+
+def _random_value(rng, ftype: str):
+    if rng.random() < 0.3:  # zeros: MAVLink 2 drops a payload's trailing zero bytes
+        return 0.0 if ftype in ("float", "double") else 0
+    if ftype in ("float", "double"):
+        return rng.uniform(-1e4, 1e4)
+    bits, signed = _INT_BITS[ftype]
+    return rng.randrange(-2 ** (bits - 1), 2 ** (bits - 1)) if signed else rng.randrange(2 ** bits)
+
+
+def _random_args(rng, cls) -> list:
+    """Constructor arguments of pymavlink message class cls, over their whole range."""
+    args = []
+    for name, ftype in zip(cls.fieldnames, cls.fieldtypes):
+        n = cls.array_lengths[cls.ordered_fieldnames.index(name)]
+        if ftype == "char":
+            args.append(bytes(rng.choice(b"\0AZaz09_") for _ in range(rng.randrange(n + 1))))
+        elif n:
+            args.append([_random_value(rng, ftype) for _ in range(n)])
+        else:
+            args.append(_random_value(rng, ftype))
+    return args
+
+
+def _signed_link(tmp_path, key: bytes, **kw) -> MavlinkLink:
+    path = tmp_path / "link.key"
+    path.write_bytes(key)
+    path.chmod(0o600)
+    return MavlinkLink(LinkConfig(url="udpout:127.0.0.1:9", signing_key=str(path)), **kw)
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_sent_frames_are_byte_for_byte_what_pymavlink_packs(tmp_path, monkeypatch, signed):
+    """Every message of the dialect, several hundred sends (the sequence wraps), with and
+    without signing: our frames against pymavlink's ``pack`` of the same message."""
+    from companion.adapters import link as link_module
+    from companion.adapters.link import _MESSAGES, _codec
+
+    # A wall clock standing still: each signed message must still get a new stamp.
+    now = int((time.time() - 1420070400) * 100_000)
+    monkeypatch.setattr(link_module, "_signing_now", lambda: now)
+    rng = random.Random(5)
+    key = bytes(range(32))
+    link = (_signed_link(tmp_path, key) if signed
+            else MavlinkLink(LinkConfig(url="udpout:127.0.0.1:9")))
+    ref = mavlink.MAVLink(None, link.cfg.own_system_id, link.cfg.own_component_id)
+    if signed:
+        ref.signing.secret_key, ref.signing.sign_outgoing = key, True
+    classes = sorted(_MESSAGES.values(), key=lambda c: c.id)
+    stamps = []
+
+    def expect(frame: bytes, msg) -> None:
+        if signed:  # ours also follows the wall clock: give pymavlink the stamp we used
+            lo, hi = struct.unpack("<IH", frame[-12:-6])
+            stamps.append(lo | hi << 32)
+            ref.signing.timestamp = stamps[-1]
+        assert frame == msg.pack(ref), msg.get_type()
+        ref.seq = (ref.seq + 1) % 256
+
+    for i in range(700):
+        if i % 2:  # the control loop's setpoint through the public call
+            q = [rng.uniform(-1, 1) for _ in range(4)]
+            rates = (rng.uniform(-3, 3), rng.uniform(-3, 3), 0.0 if i % 3 else rng.uniform(-3, 3))
+            mask, thrust, ms = rng.choice((0, 7, 128)), rng.uniform(0, 1), rng.randrange(2 ** 32)
+            frame = link.send_attitude_target(mask, q, rates, thrust, ms)
+            expect(frame, ref.set_attitude_target_encode(ms, 1, 1, mask, q, *rates, thrust))
+        else:
+            cls = classes[(i // 2) % len(classes)]
+            args = _random_args(rng, cls)
+            expect(link._send(_codec(cls.msgname), *args), cls(*args))
+    pose = MocapPose(12.345678, (0.9, 1.5, -0.5), (0.9990482, 0.0174524, -0.0348995, 0.0130896), 1)
+    frame = link.send_vision(pose, "vision")
+    roll, pitch, yaw = quat_to_euler(pose.q)
+    cov = [0.0] * 21
+    for i in (0, 6, 11):
+        cov[i] = 0.01 ** 2
+    for i in (15, 18, 20):
+        cov[i] = 0.02 ** 2
+    expect(frame, ref.vision_position_estimate_encode(12345678, 0.9, 1.5, -0.5, roll, pitch,
+                                                      yaw, covariance=cov))
+    frame = link.send_vision(pose, "odometry")
+    nan = math.nan
+    expect(frame, ref.odometry_encode(12345678, 20, 12, 0.9, 1.5, -0.5, pose.q, nan, nan, nan,
+                                      nan, nan, nan, cov, [nan] + [0.0] * 20, 0, 2, 100))
+    assert ref.seq == link._seq and link.stats.tx_dropped == 702  # never opened: none sent
+    if signed:
+        assert stamps == sorted(set(stamps))  # strictly increasing: never a replay to the peer
+        assert stamps[0] >= now
+
+
+def test_received_fields_are_what_pymavlink_decodes():
+    """Every message of the dialect, MAVLink 1 and 2, extension fields and arrays: the
+    codec's fields against pymavlink's decode of the same frame."""
+    from companion.adapters.link import _MESSAGES, _codec
+
+    rng = random.Random(6)
+    sender = mavlink.MAVLink(None, 1, 1)
+    parser = mavlink.MAVLink(None, 255, 0)
+    checked = 0
+    for cls in sorted(_MESSAGES.values(), key=lambda c: c.id):
+        codec = _codec(cls.msgname)
+        for v1 in (False, True):
+            if v1 and cls.id > 255:
+                continue
+            frame = bytes(cls(*_random_args(rng, cls)).pack(sender, force_mavlink1=v1))
+            (ref,) = parser.parse_buffer(frame)
+            start = 6 if v1 else 10
+            got = codec.decode(frame, start, frame[1])
+            assert got.get_type() == ref.get_type() == cls.msgname
+            for name in cls.fieldnames:
+                assert getattr(got, name) == getattr(ref, name), (cls.msgname, v1, name)
+            checked += 1
+    assert checked > 400
+
+
+def _frame(msg, sender=None) -> bytes:
+    sender = sender or mavlink.MAVLink(None, 1, 1)
+    return bytes(msg.pack(sender))
+
+
+def test_received_frames_are_checked_and_only_handled_ones_unpacked(monkeypatch):
+    from companion.adapters import link as link_module
+
+    decoded = []
+    real_decode = link_module._Codec.decode
+    monkeypatch.setattr(link_module._Codec, "decode",
+                        lambda self, *a: decoded.append(self.name) or real_decode(self, *a))
+    tlog = []
+    link = MavlinkLink(LinkConfig(url="udpin:127.0.0.1:14540"), clock=lambda: 50.0,
+                       tlog=lambda t, raw: tlog.append(bytes(raw)))
+    m = mavlink.MAVLink(None, 1, 1)
+    unhandled = _frame(m.attitude_target_encode(10, 7, [1, 0, 0, 0], 0.1, 0.2, 0.3, 0.5))
+    assert link._feed(unhandled, datagram=True)
+    assert (link.stats.rx, link.stats.bad, decoded, tlog) == (1, 0, [], [unhandled])
+
+    attitude = _frame(m.attitude_encode(20, 0.1, 0.2, 0.3, 1.5, -2.5, 0.25))
+    imu = _frame(m.highres_imu_encode(7, 0.5, -0.25, -9.75, *[0.0] * 10, 0))
+    assert link._feed(attitude + imu, datagram=True)  # two frames in one datagram
+    assert decoded == ["ATTITUDE", "HIGHRES_IMU"] and tlog[1:] == [attitude, imu]
+    tel = link.telemetry
+    assert (tel.body_rates, tel.rates_t, tel.accel_body, tel.t) == (
+        (1.5, -2.5, 0.25), 50.0, (0.5, -0.25, -9.75), 50.0)
+    assert set(link._tel) == {f.name for f in dataclasses.fields(tel)}
+
+    # A corrupted frame, handled or not, is malformed: not counted as received, not logged.
+    for good in (unhandled, attitude):
+        bad = bytearray(good)
+        bad[12] ^= 0x01
+        assert not link._feed(bytes(bad), datagram=True)
+    assert (link.stats.rx, link.stats.bad, len(tlog), len(decoded)) == (3, 2, 3, 2)
+    assert link.telemetry.body_rates == (1.5, -2.5, 0.25)
+    # An incompat flag we do not know (only "signed" exists) makes the frame unreadable,
+    # even with a good CRC.
+    flagged = bytearray(attitude)
+    flagged[2] = 0x02
+    flagged[-2:] = struct.pack("<H", mavlink.x25crc(bytes(flagged[1:-2]) + bytes(
+        [mavlink.MAVLink_attitude_message.crc_extra])).crc)
+    assert not link._feed(bytes(flagged), datagram=True)
+    assert (link.stats.rx, link.stats.bad) == (3, 3)
+    # Junk before a frame is one piece; the frame after it still counts.
+    assert link._feed(b"\x00junk" + attitude, datagram=True)
+    assert (link.stats.rx, link.stats.bad) == (4, 4)
+    # A datagram cut short is malformed; a stream holds the part for the next chunk.
+    assert not link._feed(attitude[:-4], datagram=True)
+    assert link.stats.bad == 5 and link._parser.buf_len() == 0
+    assert not link._feed(attitude[:-4], datagram=False)
+    assert link._parser.buf_len() == len(attitude) - 4
+    assert link._feed(attitude[-4:], datagram=False) and link.stats.bad == 5
+    # MAVLink 1 is read too.
+    v1 = bytes(m.attitude_encode(30, 0, 0, 0, 0.5, 0.5, 0.5).pack(m, force_mavlink1=True))
+    assert v1[0] == mavlink.PROTOCOL_MARKER_V1 and link._feed(v1, datagram=True)
+    assert link.telemetry.body_rates == (0.5, 0.5, 0.5)
+    # An id outside the dialect cannot be CRC-checked: logged, but nobody's.
+    unknown = bytes([0xFD, 1, 0, 0, 0, 1, 1, 3, 0, 0, 42, 0, 0])
+    assert not link._feed(unknown, datagram=True)
+    assert link.stats.foreign == 1 and tlog[-1] == unknown
+    # Another system's message is checked and logged, never handled.
+    elsewhere = mavlink.MAVLink(None, 2, 1)
+    other = _frame(elsewhere.attitude_encode(0, 0, 0, 0, 9.0, 9.0, 9.0), elsewhere)
+    n = len(decoded)
+    assert not link._feed(other, datagram=True)
+    assert link.stats.foreign == 2 and len(decoded) == n and tlog[-1] == other
+
+
+def test_a_signing_link_verifies_every_frame_before_it_counts(tmp_path):
+    key = bytes(range(32))
+    link = _signed_link(tmp_path, key)
+    vehicle = mavlink.MAVLink(None, 1, 1)
+    forger = mavlink.MAVLink(None, 1, 1)
+    now = int((time.time() - 1420070400) * 100_000)
+    for mav, k in ((vehicle, key), (forger, bytes(32))):
+        mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.timestamp = k, True, now
+    unsigned = _frame(mavlink.MAVLink(None, 1, 1).attitude_target_encode(
+        0, 0, [1, 0, 0, 0], 0, 0, 0, 0))
+    forged = _frame(forger.attitude_encode(0, 0, 0, 0, 7.0, 7.0, 7.0), forger)
+    signed = _frame(vehicle.attitude_encode(0, 0, 0, 0, 1.0, 2.0, 3.0), vehicle)
+    corrupt = bytearray(_frame(vehicle.attitude_encode(0, 0, 0, 0, 4.0, 4.0, 4.0), vehicle))
+    corrupt[14] ^= 0x10
+    for frame in (unsigned, forged, bytes(corrupt)):
+        assert not link._feed(frame, datagram=True)
+    s = link.stats
+    assert (s.rx, s.unsigned_rejected, s.bad_signature, s.bad) == (0, 1, 1, 1)
+    assert link._feed(signed, datagram=True) and link.telemetry.body_rates == (1.0, 2.0, 3.0)
+    assert not link._feed(signed, datagram=True) and link.stats.replayed == 1
+    assert link.stats.rx == 1

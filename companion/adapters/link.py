@@ -11,11 +11,15 @@ Transports (``LinkConfig.url``):
 * ``serial:DEVICE:BAUD``: a PX4 TELEM / ArduPilot SERIAL port via ``serial_asyncio_fast``;
   reopened the same way when the device goes away.
 
-Only pymavlink's generated codec is used (``MAVLink(None, sysid, compid)``, ``pack``,
-``parse_char``); mavutil's connections block and stay off the loop. Nothing here blocks:
-datagram sends are non-blocking, stream writes are buffered with a bounded backlog
-(a serial line gets at most ~0.1 s of queued bytes; beyond that new messages are
-dropped and counted rather than delivered late).
+The wire format is pymavlink's generated ardupilotmega dialect (its structs, field
+orders and CRC extras), coded here without pymavlink's per-message objects, which cost
+tens of microseconds a message in pure Python: received frames are cut out of the bytes
+and CRC-checked by message id, and only the messages the link handles are unpacked, each
+with the dialect's precompiled struct; sent frames are packed the same way, byte for
+byte what pymavlink's ``pack`` makes. mavutil's connections block and stay off the
+loop. Nothing here blocks: datagram sends are non-blocking, stream writes are buffered
+with a bounded backlog (a serial line gets at most ~0.1 s of queued bytes; beyond that
+new messages are dropped and counted rather than delivered late).
 
 Receiving: telemetry only from the autopilot component (1) of ``cfg.system_id`` is
 decoded into :class:`companion.flight.values.VehicleTelemetry`; everything else is counted as
@@ -28,8 +32,9 @@ clock, the same clock that stamps forwarded mocap poses, so PX4's timesync can m
 from __future__ import annotations
 
 import asyncio
-import copy
+import collections
 import dataclasses
+import functools
 import hashlib
 import logging
 import math
@@ -43,10 +48,16 @@ from dataclasses import dataclass
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+try:  # pymavlink's own dependency: CRC-16/MCRF4XX in C
+    from fastcrc.crc16 import mcrf4xx as _crc16
+except ImportError:  # pragma: no cover - pymavlink then falls back to pure Python too
+    def _crc16(data: bytes) -> int:
+        return mavlink.x25crc(data).crc
+
 from companion.flight.autopilot import Flavour, flavour
 from companion.config import LinkConfig
 from companion.flight.values import MocapPose, Vec3, VehicleTelemetry
-from fields.rotation import quat_to_euler
+from fields.rotation import quat_to_euler_parts
 
 __all__ = ["MavlinkLink", "BootClock", "LinkError", "HeartbeatTimeout", "LinkUrl", "LinkStats", "CommandResult", "parse_url",
            "load_signing_key"]
@@ -70,6 +81,7 @@ SERIAL_BACKLOG_S = 0.1  # s of line time queued before sends are dropped
 VISION_POS_SIGMA = 0.01  # m
 VISION_ATT_SIGMA = 0.02  # rad
 _COV_DIAG = (0, 6, 11, 15, 18, 20)
+_UNKNOWN_VELOCITY_COV = (math.nan,) + (0.0,) * 20  # ODOMETRY: NaN first = velocity unknown
 
 MAV_FRAME_BODY_FRD = 12
 MAV_FRAME_LOCAL_FRD = 20
@@ -85,6 +97,22 @@ _MAV_PARAM_TYPE_REAL32 = 9
 
 _SIGNING_EPOCH = 1420070400  # 2015-01-01T00:00:00Z
 _NEW_STREAM_WINDOW = 60 * 100_000  # one minute in 10 us units (mavlink.io signing rules)
+
+# MAVLink framing (https://mavlink.io/en/guide/serialization.html). A MAVLink 2 frame is a
+# 10-byte header (magic, payload length, incompat flags, compat flags, seq, sysid, compid,
+# 24-bit message id), the payload, a 2-byte CRC and, if signed, a 13-byte signature; a
+# MAVLink 1 frame has a 6-byte header (magic, length, seq, sysid, compid, 8-bit id).
+_V2, _V1 = mavlink.PROTOCOL_MARKER_V2, mavlink.PROTOCOL_MARKER_V1
+_SIGNED = mavlink.MAVLINK_IFLAG_SIGNED
+_SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+_V2_HEADER_LEN, _V1_HEADER_LEN = 10, 6
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_SIGN_STAMP = struct.Struct("<BQ")  # link id, then the low 6 bytes of the stamp are sent
+_MESSAGES = mavlink.mavlink_map  # message id -> pymavlink's generated class
+_BY_NAME = {cls.msgname: cls for cls in _MESSAGES.values()}
+# The CRC of a frame covers a per-message byte (CRC_EXTRA) that is never sent.
+_CRC_EXTRA = {msgid: bytes([cls.crc_extra]) for msgid, cls in _MESSAGES.items()}
 
 
 class LinkError(Exception):
@@ -183,23 +211,166 @@ class _SignatureCheck:
         self.timestamp = _signing_now()  # ratchets to the newest accepted stamp
         self._streams: dict[tuple[int, int, int], int] = {}
 
-    def check(self, msg) -> str | None:
-        """None if msg is correctly signed and fresh, else the reason it is not."""
-        buf = bytes(msg.get_msgbuf())
-        if not (buf[0] == mavlink.PROTOCOL_MARKER_V2 and buf[2] & mavlink.MAVLINK_IFLAG_SIGNED
-                and len(buf) > mavlink.MAVLINK_SIGNATURE_BLOCK_LEN):
+    def check(self, frame: bytes, system: int, component: int) -> str | None:
+        """None if the frame (as on the wire) from system/component is correctly signed
+        and fresh, else the reason it is not."""
+        if not (frame[0] == _V2 and frame[2] & _SIGNED and len(frame) > _SIGNATURE_LEN):
             return "unsigned"
-        if hashlib.sha256(self.key + buf[:-6]).digest()[:6] != buf[-6:]:
+        if hashlib.sha256(self.key + frame[:-6]).digest()[:6] != frame[-6:]:
             return "bad signature"
-        lo, hi = struct.unpack("<IH", buf[-12:-6])
+        lo, hi = struct.unpack("<IH", frame[-12:-6])
         stamp = lo | hi << 32
-        stream = (buf[-13], msg.get_srcSystem(), msg.get_srcComponent())
+        stream = (frame[-13], system, component)
         last = self._streams.get(stream)
         if stamp <= (last if last is not None else self.timestamp - _NEW_STREAM_WINDOW):
             return "replayed"
         self._streams[stream] = stamp
         self.timestamp = max(self.timestamp, stamp)
         return None
+
+
+class _Decoded:
+    """Base of the decoded messages (named tuples of their fields): ``get_type()`` as
+    pymavlink's messages have it, which ``mavutil.mode_string_v10`` asks for."""
+
+    __slots__ = ()
+    msgname = ""
+
+    def get_type(self) -> str:
+        return self.msgname
+
+
+class _Codec:
+    """One message of the dialect, coded with pymavlink's generated struct, field order
+    and CRC extra, without its message objects.
+
+    Fields go on the wire sorted by type size (``ordered_fieldnames``), not in the
+    constructor's order: ``orders[i]`` is the wire slot of constructor argument i, and
+    ``lengths[j]`` the number of struct values of wire field j (an array's elements; a
+    char array is one bytes value)."""
+
+    def __init__(self, cls) -> None:
+        self.name, self.id = cls.msgname, cls.id
+        self.crc_extra = _CRC_EXTRA[cls.id]
+        self._struct = cls.unpacker
+        self.size = cls.unpacker.size
+        wire_to_arg = sorted(range(len(cls.orders)), key=cls.orders.__getitem__)
+        self._args = tuple((i, cls.lengths[j]) for j, i in enumerate(wire_to_arg))
+        # pymavlink's *_encode methods default the trailing (extension) arguments.
+        encode = getattr(mavlink.MAVLink, cls.msgname.lower() + "_encode")
+        self._defaults = tuple(encode.__defaults__ or ())
+        spans, start = [], 0
+        for j, i in enumerate(wire_to_arg):
+            spans.append((start, cls.lengths[j], cls.fieldtypes[i] == "char"))
+            start += cls.lengths[j]
+        # None: every field one number, and a payload unpacks straight into the tuple
+        self._spans = None if all(n == 1 and not char for _, n, char in spans) else tuple(spans)
+        fields = collections.namedtuple(cls.msgname, cls.ordered_fieldnames)
+        self._type = type(cls.msgname, (fields, _Decoded), {"__slots__": (),
+                                                             "msgname": cls.msgname})
+
+    def decode(self, frame: bytes, start: int, length: int):
+        """The fields of the payload frame[start:start + length] as a named tuple, as
+        pymavlink decodes them: MAVLink 2 drops a payload's trailing zero bytes, so a short
+        payload is zero-filled (MAVLink 1 frames and older senders lack the extension
+        fields too), bytes beyond the struct are ignored, arrays are lists and char
+        arrays str."""
+        if length >= self.size:
+            values = self._struct.unpack_from(frame, start)
+        else:
+            values = self._struct.unpack(frame[start:start + length] + bytes(self.size - length))
+        if self._spans is None:
+            return self._type._make(values)
+        out = []
+        for k, n, char in self._spans:
+            v = values[k] if n == 1 else list(values[k:k + n])
+            # a C string: up to the first NUL (pymavlink decodes it the same way)
+            out.append(v.split(b"\0", 1)[0].decode("ascii", "replace") if char else v)
+        return self._type._make(out)
+
+    def payload(self, args: tuple) -> bytes:
+        """The MAVLink 2 payload of the message with the arguments of pymavlink's
+        ``<name>_encode`` (trailing ones defaulted as there): trailing zero bytes are
+        dropped, one byte is always sent."""
+        missing = len(self._args) - len(args)
+        if missing > 0:
+            args += self._defaults[len(self._defaults) - missing:]
+        flat = []
+        for i, n in self._args:
+            if n == 1:
+                flat.append(args[i])
+            else:
+                flat.extend(args[i][:n])
+        raw = self._struct.pack(*flat)
+        return raw.rstrip(b"\0") or raw[:1]
+
+
+@functools.cache  # one per message type: each builds a named tuple class
+def _codec(name: str) -> _Codec:
+    return _Codec(_BY_NAME[name])
+
+
+_HEARTBEAT = _codec("HEARTBEAT")
+_SET_ATTITUDE_TARGET = _codec("SET_ATTITUDE_TARGET")
+_SET_GPS_GLOBAL_ORIGIN = _codec("SET_GPS_GLOBAL_ORIGIN")
+_VISION_POSITION_ESTIMATE = _codec("VISION_POSITION_ESTIMATE")
+_ODOMETRY = _codec("ODOMETRY")
+_COMMAND_LONG = _codec("COMMAND_LONG")
+_PARAM_REQUEST_READ = _codec("PARAM_REQUEST_READ")
+_PARAM_SET = _codec("PARAM_SET")
+_TIMESYNC = _codec("TIMESYNC")
+
+
+def _next_start(buf: bytes, start: int) -> int:
+    """Index of the first MAVLink frame start (either magic) at or after start, or len(buf)."""
+    a, b = buf.find(_V2, start), buf.find(_V1, start)
+    if a < 0:
+        return b if b >= 0 else len(buf)
+    return a if b < 0 or a < b else b
+
+
+class _Framer:
+    """Cuts MAVLink 1 and 2 frames out of received bytes as pymavlink's robust parser
+    does: the bytes before a frame start are one piece of junk, a frame is as long as
+    its header says (so a false start swallows the bytes after it), and an incomplete
+    frame is held for the next bytes. Nothing is checked or decoded here."""
+
+    def __init__(self) -> None:
+        self._held = b""
+
+    def buf_len(self) -> int:
+        """Bytes held: the start of a frame still incomplete."""
+        return len(self._held)
+
+    def drop(self) -> None:
+        self._held = b""
+
+    def split(self, data: bytes) -> list:
+        """The whole frames (bytes) and junk (its length in bytes, an int) in data, in
+        order, after what was held; an incomplete frame at the end is held."""
+        buf = self._held + data if self._held else data
+        n, pos, out = len(buf), 0, []
+        while pos < n:
+            magic = buf[pos]
+            if magic != _V2 and magic != _V1:
+                end = _next_start(buf, pos + 1)
+                out.append(end - pos)
+                pos = end
+                continue
+            if n - pos < 3:
+                break
+            if magic == _V2:
+                size = _V2_HEADER_LEN + buf[pos + 1] + 2
+                if buf[pos + 2] & _SIGNED:
+                    size += _SIGNATURE_LEN
+            else:
+                size = _V1_HEADER_LEN + buf[pos + 1] + 2
+            if n - pos < size:
+                break
+            out.append(buf[pos:pos + size])
+            pos += size
+        self._held = buf[pos:]
+        return out
 
 
 @dataclass
@@ -260,6 +431,9 @@ def _result_name(result: int) -> str:
     return entry.name if entry is not None else f"MAV_RESULT {result}"
 
 
+_new_object = object.__new__
+
+
 class BootClock:
     """Maps the autopilot's ``time_boot_ms`` stamps onto the companion clock: the
     offset is the least arrival-minus-stamp seen (the message that came fastest), let
@@ -314,17 +488,16 @@ class MavlinkLink:
         self._clock = clock
         self._tlog = tlog
         key = load_signing_key(cfg.signing_key) if cfg.signing_key else None
-        self._mav = mavlink.MAVLink(None, srcSystem=cfg.own_system_id,
-                                    srcComponent=cfg.own_component_id)
+        self._key = key  # signs every message we send (link id 0)
         self._check = _SignatureCheck(key) if key is not None else None
-        if key is not None:
-            sig = self._mav.signing
-            sig.secret_key, sig.sign_outgoing, sig.link_id = key, True, 0
-            sig.timestamp = _signing_now()  # a bare MAVLink object starts at 0: stale to peers
+        self._sign_stamp = _signing_now()  # of our next signed message (10 us units)
+        self._seq = 0  # of our next message, mod 256
         self._parser = self._new_parser()
         self._flavour: Flavour | None = None if cfg.autopilot == "auto" else flavour(cfg.autopilot)
         self._autopilot: int | None = None
-        self._tel = VehicleTelemetry()
+        # The latest value of every VehicleTelemetry field, set in place per message; a
+        # VehicleTelemetry is built only when one is asked for (see telemetry).
+        self._tel: dict = dict(vars(VehicleTelemetry()))
         self._boot_clock = BootClock()
         self._last_heartbeat: float | None = None
         self._heartbeat_seen = asyncio.Event()
@@ -360,6 +533,9 @@ class MavlinkLink:
             "PARAM_VALUE": self._on_param_value,
             "TIMESYNC": self._on_timesync,
         }
+        # message id -> (codec, handler): only these messages are unpacked
+        self._receivers = {_BY_NAME[name].id: (_codec(name), handler)
+                           for name, handler in self._handlers.items()}
 
     # ---- lifecycle -----------------------------------------------------------------------
     async def open(self) -> None:
@@ -416,12 +592,14 @@ class MavlinkLink:
     @property
     def telemetry(self) -> VehicleTelemetry:
         """Latest telemetry, heartbeat_age (s) from the clock now."""
-        if self._last_heartbeat is None:
-            return self._tel
-        # Read every control tick: a shallow copy with one field set costs ~1 us where
-        # dataclasses.replace costs ~20 (it re-runs __init__ through introspection).
-        tel = copy.copy(self._tel)
-        object.__setattr__(tel, "heartbeat_age", self._clock() - self._last_heartbeat)
+        # Read every control tick. Built as copy.copy builds a copy (a bare instance, its
+        # dict filled): ~1 us, where VehicleTelemetry(**fields) costs ~3 (the frozen
+        # __init__ sets field by field) and dataclasses.replace ~8.
+        tel = _new_object(VehicleTelemetry)
+        fields = tel.__dict__
+        fields.update(self._tel)
+        if self._last_heartbeat is not None:
+            fields["heartbeat_age"] = self._clock() - self._last_heartbeat
         return tel
 
     @property
@@ -457,11 +635,8 @@ class MavlinkLink:
         return self._autopilot
 
     # ---- receive -------------------------------------------------------------------------
-    def _new_parser(self):
-        parser = mavlink.MAVLink(None, srcSystem=self.cfg.own_system_id,
-                                 srcComponent=self.cfg.own_component_id)
-        parser.robust_parsing = True  # junk comes back as BAD_DATA instead of raising
-        return parser
+    def _new_parser(self) -> _Framer:
+        return _Framer()
 
     def _datagram(self, data: bytes, addr) -> None:
         if self._feed(data, datagram=True) and self.url.scheme == "udpin" and addr != self._peer:
@@ -471,30 +646,21 @@ class MavlinkLink:
             self._peer = addr
 
     def _feed(self, data: bytes, datagram: bool) -> bool:
-        """Parse bytes; True if a message from the vehicle's autopilot was accepted.
+        """Take in received bytes; True if a message from the vehicle's autopilot was
+        accepted.
 
         A datagram holds whole frames, so a partial frame at its end is junk; a stream
         chunk (datagram=False) keeps it for the next chunk."""
         parser = self._parser
         from_vehicle = False
-        chunk = data
-        while True:
-            before = parser.buf_len()
-            try:
-                msg = parser.parse_char(chunk)
-            except Exception as exc:  # MAVError and, on odd input, struct/index errors
-                self._count_bad(f"undecodable frame ({exc})")
-                if not chunk and parser.buf_len() >= before:
-                    parser = self._parser = self._new_parser()  # no progress: drop the buffer
-                chunk = b""
-                continue
-            chunk = b""
-            if msg is None:
-                break
-            from_vehicle |= self._accept(msg)
+        for piece in parser.split(data):
+            if piece.__class__ is int:
+                self._count_bad(f"{piece} bytes before a frame start")
+            else:
+                from_vehicle |= self._accept(piece)
         if datagram and parser.buf_len():
             self._count_bad(f"{parser.buf_len()} trailing bytes of a partial frame")
-            self._parser = self._new_parser()
+            parser.drop()
         return from_vehicle
 
     def _count_bad(self, why: str) -> None:
@@ -502,13 +668,27 @@ class MavlinkLink:
         if n == 1 or n % 1000 == 0:
             log.warning("MAVLink %s: ignored malformed input (%d so far): %s", self.cfg.url, n, why)
 
-    def _accept(self, msg) -> bool:
-        mtype = msg.get_type()
-        if mtype == "BAD_DATA":
-            self._count_bad(getattr(msg, "reason", "bad data"))
+    def _accept(self, frame: bytes) -> bool:
+        """Check one whole frame and hand it on; True if it came from the vehicle's
+        autopilot. Every frame is CRC-checked (and, with signing, verified) and goes to
+        the tlog as received; only the messages in _handlers are unpacked."""
+        if frame[0] == _V2:
+            if frame[2] & ~_SIGNED:
+                self._count_bad(f"unknown incompat_flags 0x{frame[2]:02x}")
+                return False
+            start, msgid, system, component = (_V2_HEADER_LEN, frame[7] | frame[8] << 8
+                                               | frame[9] << 16, frame[5], frame[6])
+        else:
+            start, msgid, system, component = _V1_HEADER_LEN, frame[5], frame[3], frame[4]
+        end = start + frame[1]
+        extra = _CRC_EXTRA.get(msgid)
+        # An id outside the dialect has no CRC extra to check against: such a message is
+        # passed on undecoded, as pymavlink does (counted, logged, but foreign, see below).
+        if extra is not None and _crc16(frame[1:end] + extra) != frame[end] | frame[end + 1] << 8:
+            self._count_bad(f"bad CRC (message id {msgid})")
             return False
         if self._check is not None:
-            why = self._check.check(msg)
+            why = self._check.check(frame, system, component)
             if why is not None:
                 s = self._stats
                 field = {"unsigned": "unsigned_rejected", "bad signature": "bad_signature"}.get(
@@ -516,19 +696,22 @@ class MavlinkLink:
                 setattr(s, field, getattr(s, field) + 1)
                 n = s.unsigned_rejected + s.bad_signature + s.replayed
                 if n == 1 or n % 1000 == 0:  # a vehicle without our key sends ~200/s
+                    cls = _MESSAGES.get(msgid)
                     log.warning("MAVLink %s: rejected %s from %d/%d: %s (%d rejected so far)",
-                                self.cfg.url, mtype, msg.get_srcSystem(), msg.get_srcComponent(),
-                                why, n)
+                                self.cfg.url, cls.msgname if cls else f"message {msgid}",
+                                system, component, why, n)
                 return False
         self._stats.rx += 1
         if self._tlog is not None:
-            self._call(self._tlog, time.time_ns() // 1000, bytes(msg.get_msgbuf()))
-        if msg.get_srcSystem() != self.cfg.system_id or msg.get_srcComponent() != AUTOPILOT_COMPID:
+            self._call(self._tlog, time.time_ns() // 1000, frame)
+        if system != self.cfg.system_id or component != AUTOPILOT_COMPID or extra is None:
+            # An unchecked frame is nobody's: it must not move the reply address.
             self._stats.foreign += 1
             return False
-        handler = self._handlers.get(mtype)
-        if handler is not None:
-            handler(msg, self._clock())
+        receiver = self._receivers.get(msgid)
+        if receiver is not None:
+            codec, handler = receiver
+            handler(codec.decode(frame, start, end - start), self._clock())
         return True
 
     def _call(self, callback, *args) -> None:
@@ -543,7 +726,9 @@ class MavlinkLink:
                               callback, n)
 
     def _update(self, t: float, **fields) -> None:
-        self._tel = dataclasses.replace(self._tel, t=t, **fields)
+        tel = self._tel
+        tel.update(fields)
+        tel["t"] = t
         if self.on_telemetry is not None:
             self._call(self.on_telemetry, self.telemetry)
 
@@ -603,14 +788,16 @@ class MavlinkLink:
         if -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0:
             self.origin = (lat, lon, alt)
 
-    def _vector_ok(self, values) -> bool:
-        if _finite(*values):
+    def _vector_ok(self, values: tuple) -> bool:
+        # Telemetry vectors are float32 on the wire: their sum cannot overflow a double,
+        # so it is finite exactly when every value is (and costs one call, not one each).
+        if math.isfinite(sum(values)):
             return True
         self._count_bad("non-finite telemetry")
         return False
 
     def _on_status_text(self, msg, t: float) -> None:
-        text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode("ascii", "replace")
+        text = msg.text
         for pending in self._pending.values():
             pending.texts.append(text)
             pending.text_arrived.set()
@@ -624,8 +811,7 @@ class MavlinkLink:
             pending.acks.put_nowait(msg.result)
 
     def _on_param_value(self, msg, t: float) -> None:
-        name = msg.param_id if isinstance(msg.param_id, str) else msg.param_id.decode("ascii",
-                                                                                      "replace")
+        name = msg.param_id
         self._param_types[name] = msg.param_type
         waiter = self._param_waiters.get(name)
         if waiter is not None:
@@ -633,17 +819,27 @@ class MavlinkLink:
 
     def _on_timesync(self, msg, t: float) -> None:
         if msg.tc1 == 0:  # a request: our clock in ns, their ts1 mirrored
-            self._send(self._mav.timesync_encode(int(t * 1e9), msg.ts1))
+            self._send(_TIMESYNC, int(t * 1e9), msg.ts1)
 
     # ---- send ----------------------------------------------------------------------------
-    def _send(self, msg) -> bytes:
-        sig = self._mav.signing
-        if sig.sign_outgoing:
+    def _send(self, codec: _Codec, *args) -> bytes:
+        """Frame the message (the arguments of pymavlink's ``<name>_encode``) as
+        pymavlink's ``pack`` does, signed if we sign, and hand it to the transport."""
+        payload = codec.payload(args)
+        seq = self._seq
+        self._seq = (seq + 1) & 0xFF
+        msgid = codec.id
+        frame = _V2_HEADER.pack(_V2, len(payload), _SIGNED if self._key is not None else 0, 0,
+                                seq, self.cfg.own_system_id, self.cfg.own_component_id,
+                                msgid & 0xFFFF, msgid >> 16) + payload
+        buf = frame + _CRC.pack(_crc16(frame[1:] + codec.crc_extra))
+        if self._key is not None:
             # Never behind the wall clock nor a stamp we accepted (signing rules), so the
             # vehicle never sees our stream as stale, even across restarts.
-            sig.timestamp = max(sig.timestamp, _signing_now(), self._check.timestamp)
-        buf = msg.pack(self._mav)
-        self._mav.seq = (self._mav.seq + 1) % 256  # pack() does not advance it; send() would
+            stamp = max(self._sign_stamp, _signing_now(), self._check.timestamp)
+            self._sign_stamp = stamp + 1
+            buf += _SIGN_STAMP.pack(0, stamp)[:7]
+            buf += hashlib.sha256(self._key + buf).digest()[:6]
         if self._write(buf):
             self._stats.tx += 1
             if self._tlog is not None:
@@ -671,9 +867,8 @@ class MavlinkLink:
 
     async def _heartbeat_loop(self) -> None:
         while True:
-            self._send(self._mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
-                                                  mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                                                  mavlink.MAV_STATE_ACTIVE))
+            self._send(_HEARTBEAT, mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                       mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_ACTIVE)
             await asyncio.sleep(HEARTBEAT_PERIOD)
 
     def send_attitude_target(self, type_mask: int, q, body_rates, thrust: float,
@@ -682,16 +877,15 @@ class MavlinkLink:
         rad/s FRD, thrust normalized (autopilot.Flavour.wire gives the fields). Returns
         the encoded frame (also when it could not be sent: see stats.tx_dropped)."""
         roll_rate, pitch_rate, yaw_rate = body_rates
-        return self._send(self._mav.set_attitude_target_encode(
-            int(time_boot_ms) & 0xFFFFFFFF, self.cfg.system_id, AUTOPILOT_COMPID, type_mask,
-            [float(c) for c in q], roll_rate, pitch_rate, yaw_rate, thrust))
+        return self._send(_SET_ATTITUDE_TARGET, int(time_boot_ms) & 0xFFFFFFFF,
+                          self.cfg.system_id, AUTOPILOT_COMPID, type_mask, q, roll_rate,
+                          pitch_rate, yaw_rate, thrust)
 
     def send_gps_global_origin(self, lat: float, lon: float, alt: float) -> bytes:
         """SET_GPS_GLOBAL_ORIGIN: the EKF's origin (deg WGS84, m AMSL), which a
         vision-only vehicle never gets from a GPS."""
-        return self._send(self._mav.set_gps_global_origin_encode(
-            self.cfg.system_id, int(round(lat * 1e7)), int(round(lon * 1e7)),
-            int(round(alt * 1e3)), int(time.time() * 1e6)))
+        return self._send(_SET_GPS_GLOBAL_ORIGIN, self.cfg.system_id, int(round(lat * 1e7)),
+                          int(round(lon * 1e7)), int(round(alt * 1e3)), int(time.time() * 1e6))
 
     def send_vision(self, pose: MocapPose, kind: str = "vision") -> bytes:
         """Forward a mocap pose (NED, [w, x, y, z] body-to-NED) to the autopilot's EKF.
@@ -717,17 +911,12 @@ class MavlinkLink:
             cov[i] = var
         x, y, z = pose.position
         if kind == "vision":
-            roll, pitch, yaw = (float(a) for a in quat_to_euler(pose.q))
-            msg = self._mav.vision_position_estimate_encode(usec, x, y, z, roll, pitch, yaw,
-                                                            covariance=cov)
-        else:
-            nan = math.nan
-            msg = self._mav.odometry_encode(
-                usec, MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD, x, y, z,
-                [float(c) for c in pose.q], nan, nan, nan, nan, nan, nan, cov,
-                [nan] + [0.0] * 20, reset_counter=0, estimator_type=MAV_ESTIMATOR_TYPE_VISION,
-                quality=100)
-        return self._send(msg)
+            roll, pitch, yaw = quat_to_euler_parts(pose.q)
+            return self._send(_VISION_POSITION_ESTIMATE, usec, x, y, z, roll, pitch, yaw, cov)
+        nan = math.nan
+        return self._send(_ODOMETRY, usec, MAV_FRAME_LOCAL_FRD, MAV_FRAME_BODY_FRD, x, y, z,
+                          pose.q, nan, nan, nan, nan, nan, nan, cov, _UNKNOWN_VELOCITY_COV,
+                          0, MAV_ESTIMATOR_TYPE_VISION, 100)  # reset counter, type, quality
 
     # ---- commands ------------------------------------------------------------------------
     async def command_long(self, command: int, params7=()) -> CommandResult:
@@ -745,8 +934,8 @@ class MavlinkLink:
             self._pending[command] = pending
             try:
                 for attempt in range(cfg.command_retries):
-                    self._send(self._mav.command_long_encode(cfg.system_id, AUTOPILOT_COMPID,
-                                                             command, attempt & 0xFF, *params))
+                    self._send(_COMMAND_LONG, cfg.system_id, AUTOPILOT_COMPID, command,
+                               attempt & 0xFF, *params)
                     result = await self._next_ack(pending)
                     if result is not None:
                         return CommandResult(command, result, attempt + 1,
@@ -784,8 +973,8 @@ class MavlinkLink:
     async def param_get(self, name: str) -> float | None:
         """The parameter's value (integers decoded per autopilot), None if unanswered."""
         pid = self._param_id(name)
-        return await self._param_exchange(name, lambda: self._mav.param_request_read_encode(
-            self.cfg.system_id, AUTOPILOT_COMPID, pid, -1))
+        return await self._param_exchange(name, _PARAM_REQUEST_READ, self.cfg.system_id,
+                                          AUTOPILOT_COMPID, pid, -1)
 
     async def param_set(self, name: str, value: float) -> float | None:
         """Set a parameter; returns the value the autopilot reports back (it may have
@@ -797,8 +986,8 @@ class MavlinkLink:
                 return None
             ptype = self._param_types[name]
         wire = self._encode_param(value, ptype)
-        return await self._param_exchange(name, lambda: self._mav.param_set_encode(
-            self.cfg.system_id, AUTOPILOT_COMPID, pid, wire, ptype))
+        return await self._param_exchange(name, _PARAM_SET, self.cfg.system_id,
+                                          AUTOPILOT_COMPID, pid, wire, ptype)
 
     @staticmethod
     def _param_id(name: str) -> bytes:
@@ -810,14 +999,14 @@ class MavlinkLink:
             raise ValueError(f"parameter name {name!r}: 1..16 ASCII characters")
         return pid
 
-    async def _param_exchange(self, name: str, make) -> float | None:
+    async def _param_exchange(self, name: str, codec: _Codec, *args) -> float | None:
         lock = self._param_locks.setdefault(name, asyncio.Lock())
         async with lock:
             waiter: asyncio.Queue = asyncio.Queue()
             self._param_waiters[name] = waiter
             try:
                 for _ in range(self.cfg.command_retries):
-                    self._send(make())
+                    self._send(codec, *args)
                     try:
                         return await asyncio.wait_for(waiter.get(), self.cfg.command_timeout)
                     except TimeoutError:
