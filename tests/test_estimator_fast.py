@@ -278,3 +278,48 @@ def test_the_covariance_update_is_josephs_for_any_gain(kind):
         I_KH = np.eye(12) - K @ m.H
         assert close(m.joseph(P, K), I_KH @ P @ I_KH.T + K @ m.R @ K.T)
         assert not close(m.joseph(P, K), I_KH @ P)
+
+
+def test_numpy_scalar_inputs_give_the_float_estimates_of_float_inputs():
+    """A wind estimate's components are numpy scalars: the estimator keeps drag and the
+    external acceleration as floats, so its state and estimates stay plain floats (the
+    per-tick arithmetic is several times slower on numpy scalars) with the same values."""
+    events = hostile_stream(seed=5)
+    plain, scalars = Estimator(), Estimator()
+    out_plain, out_scalars = [], []
+    for k, (name, args) in enumerate(events):
+        ext = (0.05 * math.sin(0.01 * k), -0.03)
+        plain.drag, plain.external = 0.3, ext
+        scalars.drag, scalars.external = np.float64(0.3), tuple(np.float64(x) for x in ext)
+        out_plain += replay(plain, [(name, args)])
+        out_scalars += replay(scalars, [(name, args)])
+    assert out_plain == out_scalars  # exactly: the same float arithmetic
+    assert type(scalars.drag) is float
+    assert all(type(x) is float for x in scalars.external)
+    e = scalars.estimate(8.0)
+    values = e.position + e.velocity + e.q + e.body_rates
+    assert all(type(x) is float for x in values), {type(x) for x in values}
+    # The check can fail: a different external acceleration gives different estimates.
+    other = Estimator()
+    other.external = (0.05, -0.03)
+    assert replay(other, events) != out_plain
+
+
+@pytest.mark.parametrize("kind", ["pose", "rate"])
+def test_an_update_with_a_broken_covariance_falls_back_to_the_general_solve(kind):
+    """S not positive definite (a P that is no covariance): the Cholesky solve fails and
+    the update is filterpy's, with its general inverse."""
+    rng = np.random.default_rng(17)
+    est = Estimator()
+    m, H = (est._pose, _H_POSE) if kind == "pose" else (est._rate, _H_RATE)
+    for _ in range(50):
+        P = -random_covariance(rng)  # H P H^T + R negative definite
+        z = rng.normal(0.0, 0.01, len(m.R))
+        kf = _EKF(m.R.copy())
+        kf.P = P.copy()
+        _, dx = kf.update_selected(z, m)
+        ref = filterpy_update(P, z, H, m.R)
+        assert np.any(np.linalg.eigvalsh(ref.S) <= 0)
+        assert close(dx, ref.x.ravel(), rtol=1e-7) and close(kf.P, ref.P, rtol=1e-7)
+        off = filterpy_update(P, z * (1 + 1e-3), H, m.R)
+        assert not close(dx, off.x.ravel(), rtol=1e-7)

@@ -26,6 +26,7 @@ accepted again once it fits the grown uncertainty.
 from __future__ import annotations
 
 import math
+import struct
 from collections import deque
 from dataclasses import dataclass
 
@@ -53,7 +54,7 @@ def _flat(*cells) -> np.ndarray:
 
 
 # The entries of F that change with dt, thrust, attitude and rates (all others are the
-# identity's), in the order _predict_to writes them: dp/dv = dt I; dv/dtheta =
+# identity's), in the order _propagate packs them: dp/dv = dt I; dv/dtheta =
 # (f/m) R hat(e3) dt, whose columns are R[:, 1], -R[:, 0] and 0; dtheta/dtheta =
 # I - hat(w) dt; dtheta/dw = dt I.
 _F_CELLS = _flat((0, 3), (1, 4), (2, 5),
@@ -61,15 +62,23 @@ _F_CELLS = _flat((0, 3), (1, 4), (2, 5),
                  (6, 7), (6, 8), (7, 6), (7, 8), (8, 6), (8, 7),
                  (6, 9), (7, 10), (8, 11))
 # Process noise: position/velocity from white acceleration, attitude/rate from white
-# rate change; the nonzero entries of Q, in the order _predict_to writes them (the
-# diagonal of p, v, attitude, rate, then the p-v and attitude-rate cross terms).
+# rate change; the nonzero entries of Q, in the order _propagate packs them (the diagonal
+# of p, v, attitude, rate, then the p-v and attitude-rate cross terms).
 _Q_CELLS = _flat(*[(i, i) for i in range(12)],
                  *[(i, i + 3) for i in (0, 1, 2)], *[(i + 3, i) for i in (0, 1, 2)],
                  *[(i, i + 3) for i in (6, 7, 8)], *[(i + 3, i) for i in (6, 7, 8)])
 _FQ_CELLS = np.concatenate([_F_CELLS, 144 + _Q_CELLS])  # into F and Q stacked
-# The LAPACK Cholesky factorisation and solve behind scipy.linalg.cho_factor/cho_solve,
-# without their per-call argument checks (at 6x6 those cost ten times the factorisation).
-_potrf, _potrs = lapack.dpotrf, lapack.dpotrs
+# F's and Q's entries, packed as doubles into a preallocated array (numpy's conversion of
+# a tuple of floats costs three times as much), then spread by one gather.
+_pack_FQ = struct.Struct(f"{len(_FQ_CELLS)}d").pack_into
+
+# LAPACK's Cholesky factorisation and solve in one call (dposv: dpotrf then dpotrs, as
+# behind scipy.linalg.cho_factor/cho_solve), without their per-call argument checks (at
+# 6x6 those cost ten times the factorisation).
+_posv = lapack.dposv
+# math's functions bound once: the per-tick float code calls them dozens of times.
+_sqrt, _cos, _sin, _atan2 = math.sqrt, math.cos, math.sin, math.atan2
+_isfinite = math.isfinite
 
 
 class _Selection:
@@ -88,11 +97,25 @@ class _Selection:
         self.D = np.zeros((12 + m, 12 + m))
         self.D[12:, 12:] = R
         self.D_P = self.D[:12, :12]  # P is copied here per update
+        # The right-hand sides of the update's one Cholesky solve, ``rhs = [(P H^T)^T | z]``
+        # (m x 13), stored as its transpose rhs_T (13 x m): P H^T is then a C-contiguous
+        # block of rows that one take fills, and rhs the Fortran-ordered array LAPACK
+        # reads without a copy.
+        self.rhs_T = np.zeros((13, m))
+        self.PHT, self.z = self.rhs_T[:12], self.rhs_T[12]
+        self.rhs = self.rhs_T.T
+        self._z_offset = 12 * m * 8  # bytes to z in rhs_T
+        self._pack_z = struct.Struct(f"{m}d").pack_into  # as _pack_FQ
+
+    def set_innovation(self, *z: float) -> np.ndarray:
+        """Write the innovation z (floats) where the update reads it; returns it."""
+        self._pack_z(self.rhs_T, self._z_offset, *z)
+        return self.z
 
     def joseph(self, P: np.ndarray, K: np.ndarray) -> np.ndarray:
         """``(I - K H) P (I - K H)^T + K R K^T``, for any gain K."""
         B = self.B0 - K.dot(self.HI)  # [I - K H | K]
-        np.copyto(self.D_P, P)
+        self.D_P[...] = P
         return B.dot(self.D).dot(B.T)
 
 
@@ -132,10 +155,13 @@ class _EKF(ExtendedKalmanFilter):
     works on them, and numpy's per-call cost would dominate on 3-vectors. The error
     state ``x`` is zero outside an update (it is injected into the nominal and reset).
     :meth:`predict_covariance` and :meth:`update_selected` are filterpy's ``predict`` and
-    ``update`` for this filter, in place on preallocated arrays: ``F`` and ``Q`` are
-    written entry by entry, an update's ``S`` is solved by Cholesky, and ``H`` (which
-    only selects states) becomes indexing. They leave ``x``, ``P``, ``F``, ``Q``, ``R``,
-    ``S``, ``K`` and ``y`` as filterpy would, but not its prior/posterior snapshots.
+    ``update`` for this filter, with their constant arrays built once: ``F`` and ``Q``
+    are written entry by entry into preallocated arrays, an update's ``S`` is solved by
+    Cholesky, and ``H`` (which only selects states) becomes indexing. They leave ``x``,
+    ``P``, ``F``, ``Q``, ``R``, ``S``, ``K`` and ``y`` as filterpy would (``y`` may be a
+    view of the measurement's innovation buffer, rewritten by its next update), but not
+    its prior/posterior snapshots. Both replace ``P`` by a new array, never write into
+    it: :meth:`Estimator.estimate` keys a cached variance on the array.
     """
 
     def __init__(self, R: np.ndarray | None = None) -> None:
@@ -149,42 +175,48 @@ class _EKF(ExtendedKalmanFilter):
         FQ = np.zeros((2, 12, 12))
         self.F, self.Q = FQ[0], FQ[1]  # written in place, both with one gather
         self.F[:] = np.eye(12)
+        self._FT = self.F.T
         self._FQ_flat = FQ.reshape(-1)
-        self._FP = np.empty((12, 12))
+        self._FQ_values = np.empty(len(_FQ_CELLS))  # packed, then spread into F and Q
 
     def predict_covariance(self) -> None:
-        """``P = F P F^T + Q`` in place (filterpy's predict; the error state is zero)."""
-        P = self.P
-        np.dot(self.F, P, out=self._FP)
-        np.dot(self._FP, self.F.T, out=P)
+        """``P = F P F^T + Q`` (filterpy's predict; the error state is zero)."""
+        P = self.F.dot(self.P).dot(self._FT)
         P += self.Q
+        self.P = P
 
     def update_selected(self, z: np.ndarray, m: _Selection, gate: float | None = None):
         """filterpy's update for the measurement m (``H = I[idx]``), with its Joseph-form
         covariance ``P = (I - K H) P (I - K H)^T + K R K^T``.
 
         Returns ``(d2, dx)``: with a gate, the innovation's squared Mahalanobis distance
-        ``z^T S^-1 z`` from the same Cholesky factor as the gain (None without), and the
-        error-state correction ``K z`` as a list, or None (and no change) when
-        ``d2 > gate``.
+        ``z^T S^-1 z`` (None without), and the error-state correction ``K z`` as a list,
+        or None (and no change) when ``d2 > gate``. The gain and the distance come from
+        one Cholesky factor of S and one solve with both right-hand sides.
         """
-        P, idx = self.P, m.idx
-        PHT = P.take(idx, 1)  # P H^T (take: numpy's cheapest gather on small arrays)
+        P, idx, PHT = self.P, m.idx, m.PHT
+        P.take(idx, 1, PHT, "wrap")  # P H^T into its buffer (idx is valid: no bounds check)
+        if z is not m.z:
+            m.z[:] = z
         S = PHT.take(idx, 0)
         S += m.R  # H P H^T + R
-        c, info = _potrf(S)
-        d2 = None
-        if gate is not None:
-            Sz = _potrs(c, z)[0] if info == 0 else np.linalg.solve(S, z)
-            d2 = float(z.dot(Sz))
-            if d2 > gate:
-                self.S = S
-                return d2, None
-        # P H^T S^-1 (a general solve if S is not positive definite: a broken P)
-        K = (_potrs(c, PHT.T)[0] if info == 0 else np.linalg.solve(S, PHT.T)).T
+        # X = S^-1 rhs (a general solve if S is not positive definite: a broken P)
+        _, X, info = _posv(S, m.rhs)
+        if info != 0:
+            X = np.linalg.solve(S, m.rhs)
+        # z^T X = [(K z)^T | z^T S^-1 z] (K = P H^T S^-1): the correction and the gate's
+        # distance from one product.
+        dx = z.dot(X).tolist()
+        d2 = dx.pop()
+        if gate is None:
+            d2 = None
+        elif d2 > gate:
+            self.S = S
+            return d2, None
+        K = X[:, :12].T  # P H^T S^-1
         self.P = m.joseph(P, K)
         self.S, self.K, self.y = S, K, z
-        return d2, K.dot(z).tolist()
+        return d2, dx
 
 
 class Estimator:
@@ -208,10 +240,10 @@ class Estimator:
         # velocity estimate run ahead of the truth by as much as the mocap lets it
         # (measured: 7 mm inside the limit cycle at 1.4 m/s with 0.37 1/s). Known input:
         # its 0.2 % per tick on the velocity Jacobian is left out of F.
-        self.drag = 0.0
+        self._drag = 0.0
         # The horizontal external acceleration (m/s^2, NED x y; companion.flight.wind),
         # for the same reason: a vehicle leaning into the wind is not speeding up.
-        self.external = (0.0, 0.0)
+        self._external = (0.0, 0.0)
         self.counts = {k: 0 for k in ("fused", "duplicate", "out_of_order", "invalid",
                                       "not_tracked", "outlier", "reset", "rates")}
         # The two measurements (H, R and the arrays of their update), built once.
@@ -221,11 +253,36 @@ class Estimator:
         self._mass, self._g = pz.mass, pz.g
         self._qa, self._qw = pz.accel_noise ** 2, pz.rate_noise ** 2
         self._last: Estimate | None = None  # the latest estimate, until an input changes
+        self._var_of, self._var = None, 0.0  # the largest position variance, and its P
 
     # -- inputs ------------------------------------------------------------------------
+    # Drag and external acceleration are stored as plain floats: a numpy scalar here
+    # (a wind estimate's components are) would make every prediction's arithmetic, and
+    # the nominal state it writes, numpy's -- several times slower, the same values.
+    @property
+    def drag(self) -> float:
+        """Rotor drag coefficient (1/s) on the body x-y velocity."""
+        return self._drag
+
+    @drag.setter
+    def drag(self, c: float) -> None:
+        self._drag = float(c)
+        self._last = None  # a prediction under the old value is stale
+
+    @property
+    def external(self) -> tuple[float, float]:
+        """Horizontal external acceleration (m/s^2, NED x, y)."""
+        return self._external
+
+    @external.setter
+    def external(self, a) -> None:
+        ax, ay = a
+        self._external = (float(ax), float(ay))
+        self._last = None
+
     def set_thrust(self, t: float, thrust_n: float) -> None:
         """The collective thrust (N) commanded from time t on (commands in time order)."""
-        if math.isfinite(thrust_n):
+        if _isfinite(thrust_n):
             self._last = None
             self._thrust_log.append((t, float(thrust_n)))
 
@@ -238,9 +295,9 @@ class Estimator:
         x, y, z = float(x), float(y), float(z)
         qw, qx, qy, qz = pose.q
         qw, qx, qy, qz = float(qw), float(qx), float(qy), float(qz)
-        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)  # NaN or inf for such parts
-        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
-                and math.isfinite(pose.t) and abs(n - 1.0) <= pz.max_quat_norm_error):
+        n = _sqrt(qw * qw + qx * qx + qy * qy + qz * qz)  # NaN or inf for such parts
+        if not (_isfinite(x) and _isfinite(y) and _isfinite(z)
+                and _isfinite(pose.t) and abs(n - 1.0) <= pz.max_quat_norm_error):
             return self._count(PoseVerdict.INVALID)  # NaN, inf, or a denormalised q
         qw, qx, qy, qz = qw / n, qx / n, qy / n, qz / n
         if self.last_seq is not None and pose.seq == self.last_seq:
@@ -261,15 +318,16 @@ class Estimator:
         ex = aw * qx - ax * qw - ay * qz + az * qy
         ey = aw * qy + ax * qz - ay * qw - az * qx
         ez = aw * qz - ax * qy + ay * qx - az * qw
-        m = math.sqrt(ew * ew + ex * ex + ey * ey + ez * ez)
+        m = _sqrt(ew * ew + ex * ex + ey * ey + ez * ez)
         if ew < 0:
             m = -m  # the shorter way round
         ew, ex, ey, ez = ew / m, ex / m, ey / m, ez / m
-        s = math.sqrt(ex * ex + ey * ey + ez * ez)
-        k = 2.0 * math.atan2(s, ew) / s if s > 1e-12 else 2.0
+        s = _sqrt(ex * ex + ey * ey + ez * ez)
+        k = 2.0 * _atan2(s, ew) / s if s > 1e-12 else 2.0
         p0, p1, p2 = kf.p
-        innovation = np.array((x - p0, y - p1, z - p2, ex * k, ey * k, ez * k))
-        _, dx = kf.update_selected(innovation, self._pose, pz.gate_chi2)
+        pose_m = self._pose
+        innovation = pose_m.set_innovation(x - p0, y - p1, z - p2, ex * k, ey * k, ez * k)
+        _, dx = kf.update_selected(innovation, pose_m, pz.gate_chi2)
         if dx is None:
             return self._outlier(pose, (x, y, z), (qw, qx, qy, qz))
         self._rejected.clear()
@@ -316,8 +374,8 @@ class Estimator:
         ``rate_hold`` (a mocap dropout must not starve the filter of them)."""
         wx, wy, wz = rates
         w = (float(wx), float(wy), float(wz))
-        if (self.kf is None or not (math.isfinite(w[0]) and math.isfinite(w[1])
-                                    and math.isfinite(w[2])) or t <= self.t):
+        if (self.kf is None or not (_isfinite(w[0]) and _isfinite(w[1])
+                                    and _isfinite(w[2])) or t <= self.t):
             return False
         if self._rates and t <= self._rates[-1][0]:
             return False  # out of order, or the sample already queued
@@ -333,7 +391,9 @@ class Estimator:
             self._predict_to(ts)
             kf = self.kf
             w0, w1, w2 = kf.w
-            _, dx = kf.update_selected(np.array((wx - w0, wy - w1, wz - w2)), self._rate)
+            rate_m = self._rate
+            innovation = rate_m.set_innovation(wx - w0, wy - w1, wz - w2)
+            _, dx = kf.update_selected(innovation, rate_m)
             self._inject(dx)
             self.counts["rates"] += 1
 
@@ -351,15 +411,20 @@ class Estimator:
         p, v, q = kf.p, kf.v, kf.q
         # Forward through the queued rate samples: the newest is the best rate for now.
         w = self._rates[-1][1] if self._rates else kf.w
-        if t > self.t:
-            for dt, f in self._segments(self.t, t):
+        t0 = self.t
+        if t > t0:
+            step = self._step
+            for dt, f in self._segments(t0, t):
                 if dt > 0:
-                    p, v, q = self._step(p, v, q, w, f, dt)
+                    p, v, q = step(p, v, q, w, f, dt)
         age = t - self.last_pose_t
         P = kf.P
-        var = max(P.item(0, 0), P.item(1, 1), P.item(2, 2))
-        ahead = max(t - self.t, 0.0)
-        sigma = math.sqrt(var + self._qa * ahead ** 3 / 3.0)
+        if P is not self._var_of:  # P is replaced, never changed in place, by the filter
+            self._var_of = P
+            self._var = max(P.item(0, 0), P.item(1, 1), P.item(2, 2))
+        var = self._var
+        ahead = t - t0 if t > t0 else 0.0
+        sigma = _sqrt(var + self._qa * ahead ** 3 / 3.0)
         if age <= pz.coast_after:
             health = Health.FRESH
         elif age <= pz.lost_after and sigma <= pz.lost_sigma:
@@ -405,17 +470,19 @@ class Estimator:
         qw, qx, qy, qz = q
         k = f / self._mass
         k2 = -k * 2
-        a0, a1 = k2 * (qx * qz + qw * qy), k2 * (qy * qz - qw * qx)
-        a2 = self._g - k * (1 - 2 * (qx * qx + qy * qy))
-        c = self.drag
+        # b3 = R e3 = (2 s0, 2 s1, 1 - 2 s2): the thrust axis in NED.
+        s0, s1, s2 = qx * qz + qw * qy, qy * qz - qw * qx, qx * qx + qy * qy
+        a0, a1 = k2 * s0, k2 * s1
+        a2 = self._g - k * (1 - 2 * s2)
+        c = self._drag
         if c > 0.0:  # - c (v - b3 (b3 . v)): the body x-y part of the velocity
-            b0, b1, b2 = 2 * (qx * qz + qw * qy), 2 * (qy * qz - qw * qx), 1 - 2 * (qx * qx + qy * qy)
+            b0, b1, b2 = 2 * s0, 2 * s1, 1 - 2 * s2
             v0, v1, v2 = v
             bv = b0 * v0 + b1 * v1 + b2 * v2
             a0 -= c * (v0 - b0 * bv)
             a1 -= c * (v1 - b1 * bv)
             a2 -= c * (v2 - b2 * bv)
-        e = self.external
+        e = self._external
         a0 += e[0]
         a1 += e[1]
         if self.on_ground:
@@ -434,9 +501,9 @@ class Estimator:
         # q (x) exp(w dt / 2), renormalised.
         wx, wy, wz = w
         rx, ry, rz = wx * dt, wy * dt, wz * dt
-        ang = math.sqrt(rx * rx + ry * ry + rz * rz)
+        ang = _sqrt(rx * rx + ry * ry + rz * rz)
         if ang > 1e-12:
-            c, sn = math.cos(ang / 2), math.sin(ang / 2) / ang
+            c, sn = _cos(ang / 2), _sin(ang / 2) / ang
         else:
             c, sn = 1.0, 0.5
         dx, dy, dz = rx * sn, ry * sn, rz * sn
@@ -444,63 +511,68 @@ class Estimator:
         nx = qw * dx + qx * c + qy * dz - qz * dy
         ny = qw * dy - qx * dz + qy * c + qz * dx
         nz = qw * dz + qx * dy - qy * dx + qz * c
-        n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        n = _sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
         return p, v, (nw / n, nx / n, ny / n, nz / n)
 
     def _predict_to(self, t: float) -> None:
         """Advance the filter (nominal and covariance) to time t."""
-        kf = self.kf
-        if t > self.t:
-            qa, qw, m = self._qa, self._qw, self._mass
-            FQ, step = kf._FQ_flat, self._step
-            for dt, f in self._segments(self.t, t):
-                if dt <= 0:
-                    continue
-                # F = I + the entries of _F_CELLS, with R = R(q) before the step; white
-                # acceleration / rate-change noise integrated over dt in Q (position and
-                # attitude pick up the dt^3/3 terms).
-                q = kf.q
-                w = kf.w
-                q0, q1, q2, q3 = q
-                w0, w1, w2 = w
-                c = f / m * dt
-                c2 = c * 2
-                xx, yy, zz = q1 * q1, q2 * q2, q3 * q3
-                xy, xz, yz = q1 * q2, q1 * q3, q2 * q3
-                wx, wy, wz = q0 * q1, q0 * q2, q0 * q3
-                d2, d3 = dt * dt / 2, dt ** 3 / 3
-                a3, a2, a1, r3, r2, r1 = qa * d3, qa * d2, qa * dt, qw * d3, qw * d2, qw * dt
-                FQ[_FQ_CELLS] = (
-                    dt, dt, dt,
-                    c2 * (xy - wz), c * (1 - 2 * (xx + zz)), c2 * (yz + wx),
-                    -c * (1 - 2 * (yy + zz)), -c2 * (xy + wz), -c2 * (xz - wy),
-                    w2 * dt, -w1 * dt, -w2 * dt, w0 * dt, w1 * dt, -w0 * dt,
-                    dt, dt, dt,
-                    a3, a3, a3, a1, a1, a1, r3, r3, r3, r1, r1, r1,
-                    a2, a2, a2, a2, a2, a2, r2, r2, r2, r2, r2, r2)
-                kf.p, kf.v, kf.q = step(kf.p, kf.v, q, w, f, dt)
-                kf.predict_covariance()  # P = F P F^T + Q (the error state stays zero)
-        self.t = max(self.t, t)
+        t0 = self.t
+        if t > t0:
+            kf, propagate = self.kf, self._propagate
+            for dt, f in self._segments(t0, t):
+                if dt > 0:
+                    propagate(kf, dt, f)
+            self.t = t
         log = self._thrust_log
         while len(log) > 1 and log[1][0] <= self.t:
             self.thrust_n = log.popleft()[1]
 
+    def _propagate(self, kf: _EKF, dt: float, f: float) -> None:
+        """One constant-thrust step of the filter: the nominal by :meth:`_step`, the
+        covariance by ``P = F P F^T + Q``. F = I + the entries of _F_CELLS, with R = R(q)
+        before the step; white acceleration / rate-change noise integrated over dt in Q
+        (position and attitude pick up the dt^3/3 terms)."""
+        q0, q1, q2, q3 = q = kf.q
+        w0, w1, w2 = w = kf.w
+        c = f / self._mass * dt
+        c2 = c * 2
+        xx, yy, zz = q1 * q1, q2 * q2, q3 * q3
+        xy, xz, yz = q1 * q2, q1 * q3, q2 * q3
+        wx, wy, wz = q0 * q1, q0 * q2, q0 * q3
+        d2, d3 = dt * dt / 2, dt ** 3 / 3
+        a3, a2, a1 = self._qa * d3, self._qa * d2, self._qa * dt
+        r3, r2, r1 = self._qw * d3, self._qw * d2, self._qw * dt
+        u = kf._FQ_values
+        _pack_FQ(u, 0,
+                 dt, dt, dt,
+                 c2 * (xy - wz), c * (1 - 2 * (xx + zz)), c2 * (yz + wx),
+                 -c * (1 - 2 * (yy + zz)), -c2 * (xy + wz), -c2 * (xz - wy),
+                 w2 * dt, -w1 * dt, -w2 * dt, w0 * dt, w1 * dt, -w0 * dt,
+                 dt, dt, dt,
+                 a3, a3, a3, a1, a1, a1, r3, r3, r3, r1, r1, r1,
+                 a2, a2, a2, a2, a2, a2, r2, r2, r2, r2, r2, r2)
+        kf._FQ_flat[_FQ_CELLS] = u
+        kf.p, kf.v, kf.q = self._step(kf.p, kf.v, q, w, f, dt)
+        kf.predict_covariance()  # P = F P F^T + Q (the error state stays zero)
+
     def _inject(self, dx: list) -> None:
         """Move the error-state correction into the nominal (the error state stays zero)."""
         kf = self.kf
-        p, v, w = kf.p, kf.v, kf.w
-        kf.p = (p[0] + dx[0], p[1] + dx[1], p[2] + dx[2])
-        kf.v = (v[0] + dx[3], v[1] + dx[4], v[2] + dx[5])
+        dp0, dp1, dp2, dv0, dv1, dv2, x, y, z, dw0, dw1, dw2 = dx
+        p0, p1, p2 = kf.p
+        v0, v1, v2 = kf.v
+        kf.p = (p0 + dp0, p1 + dp1, p2 + dp2)
+        kf.v = (v0 + dv0, v1 + dv1, v2 + dv2)
         # q (x) Exp(dtheta), renormalised.
-        x, y, z = dx[6], dx[7], dx[8]
-        angle = math.sqrt(x * x + y * y + z * z)
-        k = math.sin(0.5 * angle) / angle if angle > 1e-8 else 0.5 - angle * angle / 48.0
-        bw, bx, by, bz = math.cos(0.5 * angle), x * k, y * k, z * k
+        angle = _sqrt(x * x + y * y + z * z)
+        k = _sin(0.5 * angle) / angle if angle > 1e-8 else 0.5 - angle * angle / 48.0
+        bw, bx, by, bz = _cos(0.5 * angle), x * k, y * k, z * k
         aw, ax, ay, az = kf.q
         nw = aw * bw - ax * bx - ay * by - az * bz
         nx = aw * bx + ax * bw + ay * bz - az * by
         ny = aw * by - ax * bz + ay * bw + az * bx
         nz = aw * bz + ax * by - ay * bx + az * bw
-        n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
+        n = _sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
         kf.q = (nw / n, nx / n, ny / n, nz / n)
-        kf.w = (w[0] + dx[9], w[1] + dx[10], w[2] + dx[11])
+        w0, w1, w2 = kf.w
+        kf.w = (w0 + dw0, w1 + dw1, w2 + dw2)
