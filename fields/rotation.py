@@ -17,8 +17,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 __all__ = [
-    "quat_to_matrix", "matrix_to_quat", "quat_multiply", "quat_conjugate", "quat_rotate",
-    "euler_to_quat", "euler_to_quat_parts", "quat_to_euler", "euler_to_matrix", "matrix_to_euler", "quat_normalize",
+    "quat_to_matrix", "quat_to_rows", "matrix_to_quat", "quat_multiply", "quat_conjugate", "quat_rotate",
+    "euler_to_quat", "euler_to_quat_parts", "quat_to_euler", "quat_to_euler_parts", "euler_to_matrix", "matrix_to_euler", "quat_normalize",
     "hat", "vee", "to_scipy", "from_scipy", "axis_angle_to_quat", "quat_to_rotvec",
 ]
 
@@ -77,6 +77,18 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     r[..., 2, 1] = 2 * (y * z + w * x)
     r[..., 2, 2] = 1 - 2 * (x * x + y * y)
     return r
+
+
+def quat_to_rows(q) -> tuple:
+    """:func:`quat_to_matrix` of one quaternion on plain floats: the rows of R (body to
+    world) as three 3-tuples, the same values -- for per-sample callers, where building
+    an array costs more than the arithmetic."""
+    w, x, y, z = q
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    wx, wy, wz = w * x, w * y, w * z
+    return ((1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)),
+            (2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)),
+            (2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)))
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -140,6 +152,15 @@ def quat_to_euler(q: np.ndarray) -> np.ndarray:
     theta = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
     psi = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.stack([phi, theta, psi], axis=-1)
+
+
+def quat_to_euler_parts(q) -> tuple[float, float, float]:
+    """:func:`quat_to_euler` of one ``[w, x, y, z]`` quaternion on plain floats (rad,
+    Z-Y-X): for per-message callers, where numpy's overhead is most of the cost."""
+    w, x, y, z = (float(c) for c in q)
+    return (math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y)),
+            math.asin(min(max(2 * (w * y - z * x), -1.0), 1.0)),
+            math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 
 def axis_angle_to_quat(rotvec: np.ndarray) -> np.ndarray:

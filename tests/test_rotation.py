@@ -38,5 +38,13 @@ def test_single_value_paths_equal_stacked(i):
     assert np.allclose(r.axis_angle_to_quat(v), r.axis_angle_to_quat(v[None])[0])
     assert np.allclose(r.quat_to_rotvec(a), r.quat_to_rotvec(a[None])[0])
     assert np.allclose(r.quat_to_rotvec(-a), r.quat_to_rotvec(a))  # q and -q: one rotation
+    assert np.allclose(r.quat_to_euler_parts(tuple(a)), r.quat_to_euler(a[None])[0], rtol=0, atol=1e-12)
     assert np.allclose(r.hat(v), r.hat(v[None])[0])
     assert np.allclose(r.axis_angle_to_quat(np.zeros(3)), [1, 0, 0, 0])
+
+
+def test_rows_of_one_quaternion_are_the_matrix_to_the_bit():
+    for q in Q:
+        rows = r.quat_to_rows(tuple(q.tolist()))
+        assert all(type(x) is float for row in rows for x in row)
+        assert np.array_equal(np.array(rows), r.quat_to_matrix(q))

@@ -88,3 +88,20 @@ def test_the_limit_cycle_in_a_steady_wind_is_flown_with_the_wind_countered():
     assert report["wind_m_s2"] > 0.8 * drag * 1.5  # at least the linear drag's share
     assert report["limit"] in LIMITS
     assert sim.core.model_summary()["wind_x_m_s2"] > 0.0  # blowing to +x (north)
+
+
+def test_imu_samples_take_the_last_ticks_estimate_without_a_prediction():
+    """Each IMU sample's hover, drag and wind updates rotate with the last control
+    tick's estimate: no estimator prediction per sample."""
+    sim = LockstepSim(config_from_dict({}), fields.from_spec(paper.limit_cycle(1.4)),
+                      start=(0.5, 0.0, 0.0))
+    sim.run(12.0)
+    core = sim.core
+    assert core.supervisor.mode is FlightMode.FOLLOW and not core.last_setpoint.saturated
+    predicted = []
+    estimate = core.estimator.estimate
+    core.estimator.estimate = lambda t: predicted.append(t) or estimate(t)
+    samples = core.wind.samples
+    sim.run(0.5)
+    assert core.wind.samples > samples + 40  # the samples were taken up
+    assert len(predicted) == 100  # one per control tick (200 Hz), none per IMU sample

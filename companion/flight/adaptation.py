@@ -24,6 +24,7 @@ __all__ = ["Adaptation", "SATURATED_LIMIT", "MAX_MOTION_FREQUENCY", "LIMITS"]
 SATURATED_LIMIT = 0.02  # of the ticks: beyond, a limit is what bounds the tracking
 MAX_MOTION_FREQUENCY = 6.0  # rad/s: the lead is matched no higher (the identified band)
 LIMITS = ("none", "response", "gusts", "saturation")  # what a tracking report may name
+_RATES = SetpointForm.RATES  # command() runs every tick: a global beats the enum lookup
 
 
 class Adaptation:
@@ -34,6 +35,7 @@ class Adaptation:
 
     def __init__(self, cfg: Config, controller: SE3Controller) -> None:
         self.cfg, self.controller = cfg, controller
+        self._mass = cfg.vehicle.mass  # kg, read every tick
         self.attitude = AttitudeResponse()
         self.thrust = ThrustResponse()
         self.rates = RateResponse()
@@ -76,8 +78,8 @@ class Adaptation:
         track[5] += wy * wy
         learn = not sp.saturated
         self.attitude.command(t, sp.q, learn)
-        self.thrust.command(t, (sp.thrust_n / self.cfg.vehicle.mass,), learn)
-        if sp.form is SetpointForm.RATES:
+        self.thrust.command(t, (sp.thrust_n / self._mass,), learn)
+        if sp.form is _RATES:
             self.rates.command(t, sp.body_rates[:2], learn)
 
     def on_telemetry(self, tel: VehicleTelemetry) -> None:

@@ -51,6 +51,11 @@ class Flavour:
     # read at preflight to seed the attitude response.
     attitude_gains: tuple = ()
 
+    def __post_init__(self) -> None:
+        # wire()'s per-tick lookup by identity: hashing an enum member for the dict is a
+        # Python-level call.
+        object.__setattr__(self, "_wire_masks", tuple(self.masks.items()))
+
     def type_mask(self, form: SetpointForm) -> int:
         return self.masks[form]
 
@@ -63,7 +68,11 @@ class Flavour:
             cos_tilt = 1.0 - 2.0 * (x * x + y * y)  # R[2, 2]: body z against NED down
             # ArduPilot clamps its divisor at 0.1 and fades the boost out beyond 84 deg.
             thrust *= min(1.0, max(cos_tilt, 0.1))
-        return self.masks[sp.form], sp.q, sp.body_rates, thrust
+        form = sp.form
+        for f, mask in self._wire_masks:
+            if f is form:
+                return mask, sp.q, sp.body_rates, thrust
+        return self.masks[form], sp.q, sp.body_rates, thrust  # KeyError for a form not here
 
     def in_offboard(self, custom_mode: int) -> bool:
         return self.mode_of(custom_mode) in self.offboard_modes

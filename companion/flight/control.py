@@ -329,12 +329,13 @@ class SE3Controller:
         n_F = math.sqrt(F0 * F0 + F1 * F1 + F2 * F2)
         form = self.form
         if self._ff_full or form is _RATES:
+            # b1_d and b2_d, R_d's first two columns (b3_d is n = F / |F|).
             dw, dx, dy, dz = q_d
-            xx, yy, zz, xy, xz, yz = dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz
-            wx, wy, wz = dw * dx, dw * dy, dw * dz
-            d00, d01, d02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)
-            d10, d11, d12 = 2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)
-            d20, d21, d22 = 2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)
+            dxx, dyy, dzz, dxy, dxz, dyz = dx * dx, dy * dy, dz * dz, dx * dy, dx * dz, dy * dz
+            dwx, dwy, dwz = dw * dx, dw * dy, dw * dz
+            d00, d01 = 1.0 - 2.0 * (dyy + dzz), 2.0 * (dxy - dwz)
+            d10, d11 = 2.0 * (dxy + dwz), 1.0 - 2.0 * (dxx + dzz)
+            d20, d21 = 2.0 * (dxz - dwy), 2.0 * (dyz + dwx)
         if not self._ff_full or n_F < 1e-6:
             wd0 = wd1 = wd2 = 0.0
         else:
@@ -374,33 +375,28 @@ class SE3Controller:
                 j0 += (da[0] - kx0 * (ev0 - dp[0]) - kv0 * (an0 - A[0] - dv[0]))
                 j1 += (da[1] - kx1 * (ev1 - dp[1]) - kv1 * (an1 - A[1] - dv[1]))
                 j2 += (da[2] - kx2 * (ev2 - dp[2]) - kv2 * (an2 - A[2] - dv[2]))
-            n0, n1, n2 = F0 / n_F, F1 / n_F, F2 / n_F
-            Fd0, Fd1, Fd2 = -m * j0, -m * j1, -m * j2
-            nFd = n0 * Fd0 + n1 * Fd1 + n2 * Fd2
-            nd0, nd1, nd2 = (Fd0 - n0 * nFd) / n_F, (Fd1 - n1 * nFd) / n_F, (Fd2 - n2 * nFd) / n_F
-            # The reference's body rates, led like its acceleration, in NED: R_ref w.
-            rw, rx, ry, rz = ref.q
-            xx, yy, zz, xy, xz, yz = rx * rx, ry * ry, rz * rz, rx * ry, rx * rz, ry * rz
-            wx, wy, wz = rw * rx, rw * ry, rw * rz
+            # The reference's body rates, led like its acceleration, in NED: R_ref w_r,
+            # rotated by ref.q (v + qw t + u x t, t = 2 u x v: fewer products than R_ref).
             wb, wa = ref.body_rates, ref.body_accel
             wr0, wr1, wr2 = wb[0] + lead * wa[0], wb[1] + lead * wa[1], wb[2] + lead * wa[2]
-            s_n = (((1.0 - 2.0 * (yy + zz)) * wr0 + 2.0 * (xy - wz) * wr1
-                    + 2.0 * (xz + wy) * wr2) * n0
-                   + (2.0 * (xy + wz) * wr0 + (1.0 - 2.0 * (xx + zz)) * wr1
-                      + 2.0 * (yz - wx) * wr2) * n1
-                   + (2.0 * (xz - wy) * wr0 + 2.0 * (yz + wx) * wr1
-                      + (1.0 - 2.0 * (xx + yy)) * wr2) * n2)
-            # n x dn/dt plus the yaw about n, in NED; then R_d^T of it.
-            x = n1 * nd2 - n2 * nd1 + s_n * n0
-            y = n2 * nd0 - n0 * nd2 + s_n * n1
-            z = n0 * nd1 - n1 * nd0 + s_n * n2
-            wd0 = d00 * x + d10 * y + d20 * z
-            wd1 = d01 * x + d11 * y + d21 * z
-            wd2 = d02 * x + d12 * y + d22 * z
+            rw, rx, ry, rz = ref.q
+            t0, t1, t2 = (2.0 * (ry * wr2 - rz * wr1), 2.0 * (rz * wr0 - rx * wr2),
+                          2.0 * (rx * wr1 - ry * wr0))
+            # w_d = R_d^T (n x dn/dt + s_n n), the tilt rate of n plus the reference's yaw
+            # about it, with dn/dt = (dF/dt - n (n . dF/dt)) / |F| and dF/dt = -m j. As
+            # R_d e3 = n, its components are b1_d . (n x dn/dt) = -b2_d . dn/dt,
+            # b2_d . (n x dn/dt) = b1_d . dn/dt and s_n; b1_d and b2_d are normal to n,
+            # so dn/dt's part along n drops out: each is -m j . b_d / |F|.
+            k = m / n_F
+            wd0 = k * (j0 * d01 + j1 * d11 + j2 * d21)
+            wd1 = -k * (j0 * d00 + j1 * d10 + j2 * d20)
+            wd2 = (F0 * (wr0 + rw * t0 + ry * t2 - rz * t1) + F1 * (wr1 + rw * t1 + rz * t0 - rx * t2)
+                   + F2 * (wr2 + rw * t2 + rx * t1 - ry * t0)) / n_F
         self._f_prev = f
         if form is _RATES:
             # w = R^T R_d w_d - k_R e_R, e_R = vee(R_d^T R - R^T R_d) / 2; M = R^T R_d
             # (each entry summed from a zero start: an all-zero one is +0.0).
+            d02, d12, d22 = 2.0 * (dxz + dwy), 2.0 * (dyz - dwx), 1.0 - 2.0 * (dxx + dyy)
             m00 = 0.0 + r00 * d00 + r10 * d10 + r20 * d20
             m01 = 0.0 + r00 * d01 + r10 * d11 + r20 * d21
             m02 = 0.0 + r00 * d02 + r10 * d12 + r20 * d22

@@ -30,7 +30,7 @@ from companion.flight.values import (Estimate, FlightMode, Health, MocapPose, Re
 from fields.certification import Limits
 from fields.field import Field
 from fields.flatness import G0, YawMode
-from fields.rotation import quat_to_euler, quat_to_matrix
+from fields.rotation import quat_to_euler, quat_to_rows
 
 __all__ = ["FlightCore", "TickOutput"]
 
@@ -101,6 +101,7 @@ class FlightCore:
         self._reported = 0  # supervisor transitions already handed out with a tick
         self._seen_z: float | None = None  # NED z (m) of the last pose fused
         self.last_t: float | None = None
+        self.last_estimate: Estimate | None = None  # the last tick's
         self.last_setpoint: Setpoint | None = None
         self._blend: tuple | None = None  # (guidance of the previous field, start time)
         self._phase: FlightMode | None = None
@@ -128,7 +129,18 @@ class FlightCore:
     def on_imu(self, t: float, accel_body) -> None:
         """Specific force (m/s^2, FRD) from the autopilot's IMU: the thrust path's
         response, and, flying with an unsaturated command off the ground, the hover
-        thrust (and curve), the drag and the wind's push."""
+        thrust (and curve), the drag and the wind's push.
+
+        The attitude and velocity these take are the last control tick's estimate, not
+        one predicted to t: it is at most one control period old, and what it is used
+        for hardly moves in one. It rotates the accelerometer's residual (the sample less
+        the commanded thrust and the drag, a few 0.1 m/s^2) into NED for the wind, where
+        a period's turn (~1 mrad on the limit cycle) is a 1e-3 part of it; the vertical
+        sample and R[2, 2] for the hover thrust turn together (a tilt that changes by
+        1e-3 of its cosine); and the body velocity for drag and wind changes by the
+        acceleration times the period, across the velocity (a 0.2 % change, second order
+        in the drag fit, 2 mm/s^2 in the wind). A prediction per sample cost more than
+        all the rest of it."""
         self.adapt.on_specific_force(t, accel_body)
         sp = self.last_setpoint
         c = self.cfg.control
@@ -139,15 +151,18 @@ class FlightCore:
             return
         if sp.saturated:
             return  # the real thrust is not the commanded one
-        est = self.estimator.estimate(t)
-        if self.supervisor.mode is FlightMode.LAND and (
+        est = self.last_estimate  # a tick made sp, so there is one
+        if self.supervisor.mode is _LAND and (
                 (self.ground_z is not None and est.position[2] > self.ground_z - LAST_DECIMETRE)
                 or (self.trajectory is not None and t > self.trajectory.t_end)):
             return  # the ground (here, or any moment now), not the model, carries weight
-        R = quat_to_matrix(est.q)
+        s0, s1, s2 = accel_body
+        s = (float(s0), float(s1), float(s2))
+        R = quat_to_rows(est.q)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
         if c.hover_estimation:
-            a_z = float(R[2] @ np.asarray(accel_body, dtype=float)) + G0
-            self.hover.update(0.01, sp.thrust, float(R[2, 2]), a_z)
+            a_z = (r20 * s[0] + r21 * s[1] + r22 * s[2]) + G0
+            self.hover.update(0.01, sp.thrust, r22, a_z)
             chosen = self.hover.curve  # a ThrustCurveChoice's may change; a fixed one never
             if chosen != self.controller.thrust.curve:
                 self.controller.set_thrust_curve(chosen)
@@ -155,12 +170,14 @@ class FlightCore:
                                     f"{self.hover.weighed} samples away from hover",
                                     {"curve": chosen, "samples": self.hover.weighed,
                                      "evidence": self.hover.evidence}))
-        v_body = R.T @ np.asarray(est.velocity)
+        v0, v1, v2 = est.velocity
+        v_body = (r00 * v0 + r10 * v1 + r20 * v2, r01 * v0 + r11 * v1 + r21 * v2,
+                  r02 * v0 + r12 * v1 + r22 * v2)  # R^T v
         if c.drag_estimation:
-            self.drag.update(0.01, v_body, accel_body)
+            self.drag.update(0.01, v_body, s)
             self.estimator.drag = self.drag.value
         if c.wind_estimation:
-            self.wind.update(0.01, R, accel_body, sp.thrust_n / self.mass, v_body, self.drag.value)
+            self.wind.update(0.01, R, s, sp.thrust_n / self.mass, v_body, self.drag.value)
             self.estimator.external = self.wind.value
 
     def command(self, t: float, name: str) -> tuple[bool, str]:
@@ -187,7 +204,7 @@ class FlightCore:
         dt = 0.0 if self.last_t is None else t - self.last_t
         dt = 0.0 if 0.0 > dt else dt  # max(dt, 0.0)
         self.last_t = t
-        est = self.estimator.estimate(t)
+        est = self.last_estimate = self.estimator.estimate(t)
         tel, sup = self.telemetry, self.supervisor
         if self.ground_z is None and est.health is _FRESH and tel.landed:
             self.ground_z = est.position[2]

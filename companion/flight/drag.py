@@ -42,7 +42,7 @@ class DragEstimator:
         """One sample: velocity (m/s) and specific force (m/s^2), both body FRD."""
         vx, vy = float(v_body[0]), float(v_body[1])
         sx, sy = float(accel_body[0]), float(accel_body[1])
-        if not all(math.isfinite(x) for x in (vx, vy, sx, sy)):
+        if not math.isfinite(vx + vy + sx + sy):  # finite only if each is (or an overflow)
             return self.c
         self.var += self.process_noise ** 2 * max(dt, 0.0)
         if math.hypot(vx, vy) < self.min_speed:

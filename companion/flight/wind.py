@@ -54,9 +54,11 @@ class ExternalForce:
         """One accelerometer sample: R body-to-NED (3x3), specific force (m/s^2, FRD),
         the commanded thrust per unit mass (N/kg), the body velocity (m/s, FRD) and the
         drag coefficient (1/s)."""
-        s0, s1, s2 = (float(x) for x in specific_force)
+        s0, s1, s2 = map(float, specific_force)
         v0, v1 = float(v_body[0]), float(v_body[1])
-        if not all(math.isfinite(x) for x in (s0, s1, s2, v0, v1, specific_thrust, drag)):
+        # One sum is finite only if every term is (or it overflows: as unusable), and it
+        # costs less than a test per term, every sample.
+        if not math.isfinite(s0 + s1 + s2 + v0 + v1 + specific_thrust + drag):
             return self.value
         r0, r1, r2 = s0 + drag * v0, s1 + drag * v1, s2 + specific_thrust
         dx = R[0][0] * r0 + R[0][1] * r1 + R[0][2] * r2
