@@ -54,7 +54,7 @@ class VehicleConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    rate_hz: float = opt(200.0, "Hz", "control loop / SET_ATTITUDE_TARGET rate", gt=0, le=1000)
+    rate_hz: float = opt(200.0, "Hz", "control loop / SET_ATTITUDE_TARGET rate: a timer tick whenever no mocap pose started one for 1/rate_hz s", gt=0, le=1000)
     spin_ms: float = opt(0.0, "ms", "before each tick, poll instead of sleeping for this long (0: none; the service's event loop sleeps to the microsecond, companion.service.event_loop)", ge=0, le=5)
     form: str = opt("attitude", "", "setpoint form: attitude (q + thrust [+ rates]) or rates (body rates + thrust)",
                     choices=("attitude", "rates"))

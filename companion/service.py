@@ -122,32 +122,41 @@ class LoopStats:
     """Control-loop timing, for `flatfield bench loop` and the summary (seconds)."""
 
     ticks: int = 0
-    overruns: int = 0  # ticks started more than one period late
+    pose_ticks: int = 0  # ticks a mocap pose's arrival started
+    overruns: int = 0  # timer ticks started more than one period late
     setpoints: int = 0
     poses_used: int = 0  # entries ever added to pose_to_setpoint
-    periods: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
+    # How late each tick started: after its timer's deadline, or after the arrival of the
+    # pose that woke it.
+    lateness: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
     compute: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
     pose_to_setpoint: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
     _last: tuple | None = None  # (t, cpu s, ticks, overruns, poses_used) at the last report
 
-    def report(self, t: float, period: float) -> dict | None:
+    def report(self, t: float) -> dict | None:
         """The loop since the last report (None the first time): the process's CPU (all
         its threads, from its own rusage) in % of one core, the achieved rate, late
-        ticks, the tick-start jitter against ``period`` and the latency from a mocap
-        pose's arrival to the first setpoint bytes that used it (ms, p50/p99)."""
+        ticks, the tick-start jitter (how late ticks started, against what was due) and
+        the latency from a mocap pose's arrival to the first setpoint bytes that used it
+        (ms, p50/p99)."""
         ru = resource.getrusage(resource.RUSAGE_SELF)
         now = (t, ru.ru_utime + ru.ru_stime, self.ticks, self.overruns, self.poses_used)
         last, self._last = self._last, now
         if last is None or t <= last[0]:
             return None
         wall, n, m = t - last[0], now[2] - last[2], now[4] - last[4]
-        jitter = [abs(x - period) * 1e3 for x in _newest(self.periods, n)]
+        jitter = [x * 1e3 for x in _newest(self.lateness, n)]
         latency = [x * 1e3 for x in _newest(self.pose_to_setpoint, m)]
         return {"cpu_pct": round(100.0 * (now[1] - last[1]) / wall, 2),
                 "rate_hz": round(n / wall, 2), "overruns": now[3] - last[3],
                 "jitter_p50_ms": _percentile(jitter, 50), "jitter_p99_ms": _percentile(jitter, 99),
                 "latency_p50_ms": _percentile(latency, 50),
                 "latency_p99_ms": _percentile(latency, 99), "window_s": round(wall, 3)}
+
+
+def _wake(waiter: asyncio.Future) -> None:
+    if not waiter.done():
+        waiter.set_result(None)
 
 
 def _newest(values: deque, n: int) -> list:
@@ -180,6 +189,8 @@ class CompanionService:
         self._inbox: deque = deque(maxlen=1000)  # (kind, measurement) awaiting the next tick
         self._tasks: set[asyncio.Task] = set()
         self._last_pose: MocapPose | None = None
+        self._pose_due: float | None = None  # arrival of the first pose since the last tick
+        self._waiter: asyncio.Future | None = None  # the loop's wait for its next tick
         self._forwarded_seq: int | None = None
         self._boot = clock()
         self._next_state = 0.0
@@ -341,13 +352,17 @@ class CompanionService:
         return self.command(name)
 
     # -- inputs (called on the loop) ----------------------------------------------------
-    # Measurements are queued as they arrive and fused at the start of the next tick:
-    # a fusion costs a few hundred us, and run in the socket callback it would land on
-    # the tick's deadline as often as not (measured: p99 tick-start jitter 1.2 ms at
-    # 500 Hz that way). Poses are valid at their exposure time, so fusing them a tick
-    # later changes nothing but when the work is done.
+    # Measurements are queued as they arrive and fused at the start of the next tick, so a
+    # fusion never lands on a timer tick's deadline. A pose starts that tick itself
+    # (_loop): the setpoint that uses it leaves within the fusion and the tick's compute
+    # of its arrival, instead of up to a control period later.
     def _on_pose(self, pose: MocapPose) -> None:
         self._inbox.append(("pose", pose))
+        if self._pose_due is None:
+            self._pose_due = pose.t_arrival
+        waiter = self._waiter
+        if waiter is not None and not waiter.done():
+            waiter.set_result(None)
 
     def _on_imu(self, t: float, accel_body) -> None:
         self._inbox.append(("imu", (t, accel_body)))
@@ -387,39 +402,61 @@ class CompanionService:
         return code
 
     async def _loop(self, stop: asyncio.Event, until=None) -> None:
+        """Ticks started by the mocap (each pose's arrival) and by a timer, so that the
+        setpoint stream never pauses longer than one control period: at rate_hz with
+        mocap below it, about rate_hz + the mocap rate ticks a second. The wait is the
+        selector's (to the microsecond, :func:`event_loop`), not a spin (unless
+        control.spin_ms asks for one)."""
+        loop = asyncio.get_running_loop()
         period = 1.0 / self.cfg.control.rate_hz
+        # A pose flood (a misconfigured or hostile source) starts ticks no closer than
+        # this after the last pose-started one: four times the control rate, far above
+        # any mocap's. A pose just after a timer tick starts its own at once.
+        min_gap = period / 4.0
         fwd_period = 1.0 / self.cfg.mocap.forward_hz
         next_tick = self.clock()
         next_fwd = next_tick
-        last_start = None
+        last_pose_start = -math.inf
         spin = self.cfg.control.spin_ms * 1e-3
         served = False
         while not stop.is_set() and (until is None or not until()):
             now = self.clock()
-            if now < next_tick:
-                # The selector sleeps in whole milliseconds (rounded up): sleep to within
-                # `spin` of the deadline, then run the loop without blocking (I/O still
-                # served) until it is due.
-                await asyncio.sleep(next_tick - now - spin if next_tick - now > spin else 0)
+            pose_due = self._pose_due
+            due = next_tick if pose_due is None else max(pose_due, last_pose_start + min_gap)
+            if now < due - spin:
+                waiter = self._waiter = loop.create_future()
+                timer = loop.call_later(due - spin - now, _wake, waiter)
+                try:
+                    await waiter
+                finally:
+                    timer.cancel()
+                    self._waiter = None
                 continue
-            if not served:
-                # Due: one more pass of the loop first, so the callbacks for what the last
-                # select saw (poses that arrived while the process was not scheduled) run
-                # before the tick; else a stalled loop wakes to a tick that judges the
-                # mocap by stale poses (measured: a 169 ms stall, a coasting failsafe,
-                # the poses in the socket all along).
+            if now < due:  # control.spin_ms: poll (I/O still served) for the rest
+                await asyncio.sleep(0)
+                continue
+            if pose_due is None and not served:
+                # A timer tick: one more pass of the loop first, so the callbacks for what
+                # the last select saw (poses that arrived while the process was not
+                # scheduled) run before the tick; else a stalled loop wakes to a tick that
+                # judges the mocap by stale poses (measured: a 169 ms stall, a coasting
+                # failsafe, the poses in the socket all along).
                 served = True
                 await asyncio.sleep(0)
                 continue
             served = False
+            self._pose_due = None
             start = self.clock()
-            if last_start is not None:
-                self.stats.periods.append(start - last_start)
-            last_start = start
-            if start - next_tick > period:
+            self.stats.lateness.append(start - due)
+            if pose_due is not None:
+                last_pose_start = start
+                self.stats.pose_ticks += 1
+                next_tick = start + period
+            elif start - next_tick > period:
                 self.stats.overruns += 1
-                next_tick = start  # late: do not burst to catch up
-            next_tick += period
+                next_tick = start + period  # late: do not burst to catch up
+            else:
+                next_tick += period
             self._tick(start)
             if self._neighbours_due(start):
                 self._spawn(self._refresh_neighbours())
@@ -427,8 +464,6 @@ class CompanionService:
                 self._forward_pose()
                 next_fwd = max(next_fwd + fwd_period, start)
             self.stats.compute.append(self.clock() - start)
-            # Let the link, mocap and bridge callbacks run between ticks.
-            await asyncio.sleep(0)
 
     def _tick(self, t: float) -> None:
         core = self.core
@@ -493,7 +528,7 @@ class CompanionService:
             self.flightlog.event(t, kind, text, **data)
         if t >= self._next_report:
             self._next_report = t + LOOP_REPORT_S
-            figures = self.stats.report(t, 1.0 / self.cfg.control.rate_hz)
+            figures = self.stats.report(t)
             if figures is not None:
                 self.flightlog.event(t, "loop", "loop: cpu {cpu_pct:.1f} %, {rate_hz:.1f} Hz, "
                                      "jitter p99 {jitter_p99_ms:.2f} ms, pose to setpoint p99 "
@@ -698,5 +733,6 @@ class CompanionService:
                                      link=dataclasses.asdict(self.link.stats) if self.link else None,
                                      mocap=(dataclasses.asdict(self.mocap.counters)
                                             if hasattr(self.mocap, "counters") else None),
-                                     ticks=self.stats.ticks, overruns=self.stats.overruns)
+                                     ticks=self.stats.ticks, pose_ticks=self.stats.pose_ticks,
+                                     overruns=self.stats.overruns)
             self.flightlog.close()

@@ -44,9 +44,10 @@ def test_demo_flight_over_loopback(tmp_path, autopilot):
     assert s["radial_max_m"] < 0.05 and s["altitude_max_m"] < 0.04
     assert s["converged_s"] < 8.0
     assert s["failsafes"] == []  # in particular no offboard / guided loss
-    # control.rate_hz = 200: held (RATE_FLOOR), and never above it (a late tick moves
-    # the schedule instead of bursting; 1 % for the span's end points).
-    assert RATE_FLOOR * 200.0 <= s["setpoint_rate_hz"] <= 1.01 * 200.0
+    # control.rate_hz = 200 held (RATE_FLOOR); each 120 Hz mocap pose also starts a tick,
+    # and nothing more does (a late tick moves the schedule instead of bursting; 1 % for
+    # the span's end points).
+    assert RATE_FLOOR * 200.0 <= s["setpoint_rate_hz"] <= 1.01 * (200.0 + 120.0)
     assert s["field_updates"] == {"accepted": 1, "rejected": 1}
     # The spiral was flown: by the landing command the vehicle is well inside the circle.
     truth = read_truth(tmp_path / "truth.csv")

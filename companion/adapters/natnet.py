@@ -394,11 +394,29 @@ class NatNetCounters:
 
 
 class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, receiver: "NatNetReceiver") -> None:
+    """Hands each datagram to the receiver, then drains the socket: asyncio reads one
+    datagram per loop pass, so after the process was not scheduled for a while the
+    frames queued in the socket would reach the control loop one pass at a time, the
+    newest last; drained, the next tick sees them all."""
+
+    DRAIN = 64  # datagrams read per wake-up at most: a flood cannot hold the loop
+
+    def __init__(self, receiver: "NatNetReceiver", sock: socket.socket) -> None:
         self.receiver = receiver
+        self.sock = sock
 
     def datagram_received(self, data: bytes, addr) -> None:
-        self.receiver._on_packet(data)
+        on_packet = self.receiver._on_packet
+        on_packet(data)
+        recv = self.sock.recv
+        for _ in range(self.DRAIN):
+            try:
+                data = recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # a pending socket error: left for the transport's own read
+                return
+            on_packet(data)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable when the server is not up yet: keep trying.
@@ -478,10 +496,11 @@ class NatNetReceiver:
         cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         cmd.setblocking(False)
         cmd.bind((cfg.local, 0))
-        self._cmd, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self), sock=cmd)
+        self._cmd, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self, cmd), sock=cmd)
         if cfg.multicast:
-            self._data, _ = await loop.create_datagram_endpoint(
-                lambda: _Protocol(self), sock=self._multicast_socket())
+            data = self._multicast_socket()
+            self._data, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self, data),
+                                                                sock=data)
         self._send(connect_packet())
         self._task = asyncio.create_task(self._keepalive(), name="natnet-keepalive")
         log.info("NatNet client %s:%d -> server %s:%d (%s), rigid body %d, axes %s",

@@ -8,9 +8,10 @@ companion's own figures.
   Goals: median <= 100 us, p99 <= 300 us.
 * loop: the real UDP path. The bundled plant runs as its own process; the service runs
   here at ``control.rate_hz`` = 500 with NatNet mocap at 120 Hz, takes off and follows the
-  limit cycle; the figures are the tick periods (jitter against 2 ms), late ticks, and
-  the latency from a mocap pose's arrival to the first setpoint sent after it.
-  Goal: p99 period jitter <= 1 ms.
+  limit cycle; the figures are the tick-start jitter (how late each tick started
+  against its timer's deadline or the arrival of the pose that started it), late ticks,
+  and the latency from a mocap pose's arrival to the first setpoint sent after it.
+  Goal: p99 tick-start jitter <= 1 ms.
 * soak: a 30-minute lockstep flight: memory and speed trends, tracking per 30 s.
   Tracking figures of both soaks are taken from FOLLOW + SETTLE_S on
   (companion.lab.windows): a chunk is clipped to that, one wholly before it has none.
@@ -48,12 +49,15 @@ def measure_tick(seconds: float) -> dict:
     from companion.lab.lockstep import LockstepSim
     from companion.flight.values import FlightMode
     from fields.paper import limit_cycle
-    from pymavlink.dialects.v20 import common as mavlink
+    from companion.adapters.link import MavlinkLink
 
-    sim = LockstepSim(Config(), fields.from_spec(limit_cycle(1.4)), start=(0.5, 0.0, 0.0))
+    cfg = Config()
+    sim = LockstepSim(cfg, fields.from_spec(limit_cycle(1.4)), start=(0.5, 0.0, 0.0))
     sim.run(12.0)  # take off, enter, follow
     core = sim.core
-    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    # The service's own encoder; a link never opened frames each setpoint as it would
+    # send it and drops it (counted in its stats).
+    link = MavlinkLink(cfg.link)
     flavour = sim.flavour
     tick_us, pose_us, modes = [], [], set()
     tick, on_pose, perf = core.tick, core.on_pose, time.perf_counter
@@ -62,8 +66,7 @@ def measure_tick(seconds: float) -> dict:
         a = perf()
         out = tick(t)
         mask, q, rates, thrust = flavour.wire(out.setpoint, out.log.estimate.q)
-        mav.set_attitude_target_encode(int(t * 1000) & 0xFFFFFFFF, 1, 1, mask, q,
-                                       rates[0], rates[1], rates[2], thrust).pack(mav)
+        link.send_attitude_target(mask, q, rates, thrust, int(t * 1000))
         tick_us.append((perf() - a) * 1e6)
         modes.add(out.log.mode)
         return out
@@ -112,13 +115,13 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
                 mode = service.core.supervisor.mode if service.core else None
                 if mode is FlightMode.FOLLOW and t_end is None:
                     t_end = time.monotonic() + follow_s
-                    service.stats.periods.clear()
+                    service.stats.lateness.clear()
                     service.stats.pose_to_setpoint.clear()
                     service.stats.compute.clear()
                     ticks0 = service.stats.ticks
                 if t_end is not None and time.monotonic() >= t_end:
                     stats = service.stats
-                    snap = (list(stats.periods), list(stats.pose_to_setpoint),
+                    snap = (list(stats.lateness), list(stats.pose_to_setpoint),
                             list(stats.compute), stats.ticks - ticks0, stats.overruns)
                     stop.set()
                     await task
@@ -126,11 +129,10 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
             raise RuntimeError(f"the service stopped before following (exit {task.result()})")
 
         try:
-            periods, latency, compute, ticks, overruns = run_service(main())
+            lateness, latency, compute, ticks, overruns = run_service(main())
         finally:
             _stop(plant)
-    period = 1.0 / rate_hz
-    jitter = [abs(x - period) * 1e3 for x in periods]
+    jitter = [x * 1e3 for x in lateness]
     return {"rate_hz": rate_hz, "follow_s": follow_s, "ticks": ticks,
             "achieved_hz": ticks / follow_s, "overruns": overruns,
             "jitter_p50_ms": _pct(jitter, 50), "jitter_p99_ms": _pct(jitter, 99),
@@ -247,7 +249,7 @@ def format_table(f: dict) -> str:
         "companion loop over UDP" + (" (quick)" if f["quick"] else ""),
         f"  {f['rate_hz']:.0f} Hz for {f['follow_s']:.0f} s following the limit cycle: "
         f"{f['achieved_hz']:.1f} Hz achieved, {f['overruns']} late ticks",
-        f"  period jitter: p50 {f['jitter_p50_ms']:.3f} ms, p99 {f['jitter_p99_ms']:.3f} ms "
+        f"  tick-start jitter: p50 {f['jitter_p50_ms']:.3f} ms, p99 {f['jitter_p99_ms']:.3f} ms "
         f"(goal <= {g['loop_jitter_p99_ms']:.0f}), max {f['jitter_max_ms']:.2f} ms",
         f"  tick compute: p50 {f['compute_p50_us']:.0f} us, p99 {f['compute_p99_us']:.0f} us",
         f"  mocap arrival -> setpoint sent: p50 {f['pose_to_setpoint_p50_ms']:.2f} ms, "
@@ -312,14 +314,22 @@ def measure_fleet(n: int, seconds: float, rate_hz: float = 100.0) -> dict:
             rec = read_flight(d)
             w = rec.t[rec.mode == "follow"]
             if len(w) > 10:
-                expected = (w[-1] - w[0]) * rate_hz
-                missed.append(max(0.0, 1.0 - (len(w) - 1) / expected))
+                missed.append(_missed_periods(w, rate_hz))
     return {"vehicles": n, "rate_hz": rate_hz, "window_s": window, "following": following,
             "stopped_processes": dead,
             "missed_ticks_mean": float(np.mean(missed)) if missed else float("nan"),
             "missed_ticks_max": float(np.max(missed)) if missed else float("nan"),
             "state_loss_mean": float(np.mean(lost)) if lost else float("nan"),
             "state_loss_max": float(np.max(lost)) if lost else float("nan")}
+
+
+def _missed_periods(t: np.ndarray, rate_hz: float) -> float:
+    """The fraction of control periods over ``t`` (tick times, s) in which no tick came:
+    a gap of k periods (rounded) between two ticks missed k - 1 of them. Counted from the
+    gaps, not from the number of ticks, because poses start ticks of their own
+    (companion.service): a vehicle can tick more often than rate_hz and still miss some."""
+    gaps = np.diff(t) * rate_hz
+    return float(np.sum(np.maximum(np.rint(gaps) - 1.0, 0.0)) / max((t[-1] - t[0]) * rate_hz, 1.0))
 
 
 CPU_SETTLE_S = 5.0  # s after FOLLOW starts before the CPU window (the entry's compiles)
