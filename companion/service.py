@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import itertools
 import json
 import logging
@@ -394,6 +395,10 @@ class CompanionService:
             log.error("%s", exc)
             await self._close()
             return EX_CONFIG
+        # What start-up built (modules, the field, the certification) lives as long as the
+        # service: kept out of the collector's generations, a full collection walks only
+        # what flying allocates and no longer lands a pause of milliseconds on a tick.
+        gc.freeze()
         try:
             await self._loop(stop)
             code = await self._orderly_stop() if self.core.supervisor.mode in FLYING else 0

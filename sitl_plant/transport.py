@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import logging
+import socket
 from dataclasses import dataclass
 from urllib.parse import parse_qs, urlsplit
 
@@ -45,11 +46,30 @@ class LinkSpec:
 
 
 class _UdpProtocol(asyncio.DatagramProtocol):
-    def __init__(self, link: "UdpLink") -> None:
+    """Hands on each datagram, then the rest queued in the socket. asyncio reads one
+    datagram per loop pass; a plant short of CPU (many vehicles, many companions on one
+    machine) then falls behind its sockets, and a setpoint is flown a second after it
+    was sent. An autopilot takes its messages as they come: drained, the newest is never
+    behind the ones before it by more than one pass."""
+
+    DRAIN = 256  # datagrams per wake-up at most: a flood cannot hold the loop
+
+    def __init__(self, link: "UdpLink", sock: socket.socket) -> None:
         self.link = link
+        self.sock = sock
 
     def datagram_received(self, data: bytes, addr) -> None:
-        self.link._received(data, addr)
+        received = self.link._received
+        received(data, addr)
+        recvfrom = self.sock.recvfrom
+        for _ in range(self.DRAIN):
+            try:
+                data, addr = recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # a pending socket error: left for the transport's own read
+                return
+            received(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port-unreachable while nobody listens on the remote port: expected, quiet.
@@ -70,8 +90,12 @@ class UdpLink:
     async def open(cls, host: str, local_port: int, remote: tuple[str, int]) -> "UdpLink":
         link = cls(remote)
         loop = asyncio.get_running_loop()
+        family, _, _, _, address = socket.getaddrinfo(host, local_port, type=socket.SOCK_DGRAM)[0]
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        sock.setblocking(False)
+        sock.bind(address)
         link._transport, _ = await loop.create_datagram_endpoint(
-            lambda: _UdpProtocol(link), local_addr=(host, local_port))
+            lambda: _UdpProtocol(link, sock), sock=sock)
         link.local = link._transport.get_extra_info("sockname")[:2]
         return link
 

@@ -278,8 +278,12 @@ def measure_fleet(n: int, seconds: float, rate_hz: float = 100.0) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
         region = ((-1.0, -1.0, -1.0), (1.0, float(n), -0.2))
+        # The plant lines the vehicles up 1 m apart along y: the geofence holds them all
+        # (the default's 5 m would put the sixth on, and the rest beyond, its edge).
+        fence = {"failsafe": {"geofence_min": [-3.0, -3.0, -2.5],
+                              "geofence_max": [3.0, float(n) + 2.0, 0.2]}}
         with fleet(folder, [hold(i) for i in range(n)], rate_hz=rate_hz, region=region,
-                   physics_hz=500.0) as f:
+                   physics_hz=500.0, config=fence) as f:
             gs = open_session(session_config(ZenohConfig(mode="client", connect=f.router)))
             seen: dict[str, list] = {}
 
