@@ -398,7 +398,11 @@ class CompanionService:
         # What start-up built (modules, the field, the certification) lives as long as the
         # service: kept out of the collector's generations, a full collection walks only
         # what flying allocates and no longer lands a pause of milliseconds on a tick.
+        # Flying makes little cyclic garbage (a tick's values are freed by their counts),
+        # so the collector runs after 20000 net allocations instead of 700 (measured:
+        # bench cpu at 200 Hz 16.9 -> 14.8 % with the freeze, about 1 % less with this).
         gc.freeze()
+        gc.set_threshold(20000, 20, 20)
         try:
             await self._loop(stop)
             code = await self._orderly_stop() if self.core.supervisor.mode in FLYING else 0
