@@ -361,9 +361,8 @@ class CompanionService:
         self._inbox.append(("pose", pose))
         if self._pose_due is None:
             self._pose_due = pose.t_arrival
-        waiter = self._waiter
-        if waiter is not None and not waiter.done():
-            waiter.set_result(None)
+        if self._waiter is not None:
+            _wake(self._waiter)
 
     def _on_imu(self, t: float, accel_body) -> None:
         self._inbox.append(("imu", (t, accel_body)))

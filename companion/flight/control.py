@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 from companion.flight.values import Estimate, Reference, Setpoint, SetpointForm, quick_init
 from fields.flatness import G0
+from fields.rotation import quat_to_rows
 
 __all__ = ["Gains", "VehicleModel", "ThrustModel", "SE3Controller", "ControlOutput", "Lead",
            "attitude_from_thrust_vector", "FEEDFORWARD"]
@@ -249,13 +250,7 @@ class SE3Controller:
             a0 += c * uf - s * ul
             a1 += s * uf + c * ul
             a2 += p2 * J[2] + h2 * S[2]
-        # R from q (fields.rotation.quat_to_matrix's formula), each product once.
-        qw, qx, qy, qz = est.q
-        xx, yy, zz, xy, xz, yz = qx * qx, qy * qy, qz * qz, qx * qy, qx * qz, qy * qz
-        wx, wy, wz = qw * qx, qw * qy, qw * qz
-        r00, r01, r02 = 1.0 - 2.0 * (yy + zz), 2.0 * (xy - wz), 2.0 * (xz + wy)
-        r10, r11, r12 = 2.0 * (xy + wz), 1.0 - 2.0 * (xx + zz), 2.0 * (yz - wx)
-        r20, r21, r22 = 2.0 * (xz - wy), 2.0 * (yz + wx), 1.0 - 2.0 * (xx + yy)
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = quat_to_rows(est.q)
         if drag > 0.0:
             # drag (b1 . v_ref) b1 + drag (b2 . v_ref) b2; the force it answers turns
             # with the field as the reference acceleration does, so it is led alike

@@ -5,7 +5,7 @@ companion's own figures.
   field's flow derivatives, the endogenous transform, the SE(3) controller, the
   autopilot encoding and the SET_ATTITUDE_TARGET bytes -- on a vehicle following the
   paper's limit cycle (brought there in lockstep), plus the cost of fusing one mocap pose.
-  Goals: median <= 100 us, p99 <= 300 us.
+  Goals: tick median <= 50 us, p99 <= 300 us; pose fused median <= 60 us.
 * loop: the real UDP path. The bundled plant runs as its own process; the service runs
   here at ``control.rate_hz`` = 500 with NatNet mocap at 120 Hz, takes off and follows the
   limit cycle; the figures are the tick-start jitter (how late each tick started
@@ -33,7 +33,7 @@ import numpy as np
 
 __all__ = ["measure", "format_table", "measure_tick", "measure_loop"]
 
-GOALS = {"tick_median_us": 100.0, "tick_p99_us": 300.0, "loop_jitter_p99_ms": 1.0,
+GOALS = {"tick_median_us": 50.0, "tick_p99_us": 300.0, "pose_median_us": 60.0, "loop_jitter_p99_ms": 1.0,
          "cpu_pct": {"200": 8.0, "500": 15.0}, "cpu_jitter_p99_ms": 0.5, "cpu_latency_p99_ms": 1.0}
 
 
@@ -244,7 +244,8 @@ def format_table(f: dict) -> str:
             f"    median {f['tick_median_us']:7.1f} us   (goal <= {g['tick_median_us']:.0f})",
             f"    p99    {f['tick_p99_us']:7.1f} us   (goal <= {g['tick_p99_us']:.0f})",
             f"    max    {f['tick_max_us']:7.1f} us",
-            f"  mocap pose fused: median {f['pose_median_us']:.1f} us, p99 {f['pose_p99_us']:.1f} us"])
+            f"  mocap pose fused: median {f['pose_median_us']:.1f} us (goal <= {g['pose_median_us']:.0f}), "
+            f"p99 {f['pose_p99_us']:.1f} us"])
     return "\n".join([
         "companion loop over UDP" + (" (quick)" if f["quick"] else ""),
         f"  {f['rate_hz']:.0f} Hz for {f['follow_s']:.0f} s following the limit cycle: "
