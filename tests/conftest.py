@@ -3,21 +3,24 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import socket
 import threading
 
 import pytest
 
-# Real-time flights (a service and a plant process, about 45 % of a core together, plus
-# the test) run in two serial lanes, each lane on one of the two xdist workers
-# (pyproject: -n 2 --dist loadgroup); the lockstep and unit tests fill in around them.
-# A third worker running lockstep beside both lanes starved the flights on a 2-core
-# machine (measured: 2-6 of ~470 tests failing per run on mocap gaps over 150 ms and
-# control rates under 90 %, against 1 with two workers). The lanes hold about equal
-# flight time (measured: a 310 s, b 290 s on an idle 2-core machine); the worker done
-# first takes the lockstep and unit tests meanwhile. Flights shared by several tests
-# (module-scoped fixtures in test_faults.py and test_bringup.py) rely on a module's
-# tests running together, which a lane (one work unit of --dist loadgroup) keeps.
+# Real-time flights (a service and a plant process, about half a core together, plus the
+# test) run in two serial lanes, each on a worker of its own (gw0, gw1); the lockstep and
+# unit tests go to a third worker (gw2) and to the flight workers once their lane is done
+# (pyproject: -n 3 --dist loadgroup, the scheduler below). A flight is mostly waiting, so
+# two of them leave a core free for the lockstep work. The lockstep tests run at nice 10,
+# so that on a busy machine the flights' processes get the CPU first (measured on a
+# 2-core machine with one core kept busy and three workers at nice 0: a take-off held for
+# a 0.16 s mocap gap). A worker nices itself before its first lockstep test, which on a
+# flight worker comes after its lane (lanes are handed out first). The lanes hold about
+# equal flight time. Flights shared by several tests (module-scoped fixtures in
+# test_faults.py and test_bringup.py) rely on a module's tests running together, which a
+# lane (one work unit) keeps.
 FLIGHT_LANES = {
     "test_faults.py": "flights-a", "test_plant_mavlink.py": "flights-a",
     "test_landing_flights.py": "flights-a",
@@ -25,6 +28,41 @@ FLIGHT_LANES = {
     "test_soak.py": "flights-b", "test_security.py": "flights-b", "test_bringup.py": "flights-b",
     "test_service_notify.py": "flights-b",
 }
+LANES = sorted(set(FLIGHT_LANES.values()))
+LOCKSTEP_NICE = 10
+_niced = False
+
+
+def _worker_index(workerid: str) -> int:
+    return int(workerid.removeprefix("gw"))
+
+
+def pytest_runtest_setup(item):
+    global _niced
+    if (not _niced and item.path.name not in FLIGHT_LANES
+            and hasattr(item.config, "workerinput")):
+        os.nice(LOCKSTEP_NICE)  # inherited by the processes its tests start
+        _niced = True
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_xdist_make_scheduler(config, log):
+    """--dist loadgroup, with the flight lanes handed to gw0 and gw1 first and never to
+    the other workers while those live."""
+    from xdist.scheduler import LoadGroupScheduling
+
+    class LaneScheduling(LoadGroupScheduling):
+        def _assign_work_unit(self, node) -> None:
+            flights = _worker_index(node.workerinput["workerid"]) < len(LANES)
+            # Flight workers take a lane first; the others anything but a lane, unless
+            # only lanes are left (never while both flight workers live).
+            pick = next((scope for scope in self.workqueue if (scope in LANES) == flights),
+                        None) if self.workqueue else None
+            if pick is not None and pick != next(iter(self.workqueue)):
+                self.workqueue.move_to_end(pick, last=False)
+            super()._assign_work_unit(node)
+
+    return LaneScheduling(config, log)
 
 
 @pytest.hookimpl(tryfirst=True)

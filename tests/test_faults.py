@@ -24,6 +24,11 @@ from realtime import STALL_S, wait_for_mode
 # starts following (the entry hands over about 1 s off the circle).
 ON_CYCLE_S = 2.0
 T_FAULT = 13.0  # s of plant time, for faults the plant schedules
+# m/s down that only a fall reaches: the fastest descent either autopilot commands is
+# PX4's MPC_Z_VEL_MAX_DN (1.5 m/s; its landing 0.7, ArduPilot's LAND_SPEED 0.5, ours
+# 0.3), and a vehicle falling from the 0.5 m flight height passes it after 0.15 s. A
+# landing's own transient was measured at 1.0 m/s.
+FALL_VZ = 1.5
 
 
 def _on_field(v) -> None:
@@ -86,7 +91,7 @@ def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
         starts = [e.text for e in restarted.events if e.kind == "start"]
         assert any("no take-off without a command" in x for x in starts), starts
     vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
-    assert np.max(vz) < 1.0  # m/s down
+    assert np.max(vz) < FALL_VZ
     print(f"killed run: last tick {t_kill - killed.t[-1]:.2f} s before the kill; restarted run "
           f"met the vehicle {'airborne' if airborne else 'landed'}: {reasons[:2]!r}")
 
@@ -292,7 +297,7 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(rela
     # too and its failsafe lands the vehicle without one (level, descending, drifting
     # with the speed it had). Whatever the autopilot chose, it came down gently.
     vz = np.diff(truth.position[:, 2]) / np.diff(truth.t)
-    assert np.max(vz) < 1.0  # m/s down, at most: no fall
+    assert np.max(vz) < FALL_VZ  # no fall
     descent, drift = _descent_and_drift(truth, t_long - _clock_offset(truth, rec, 0.0))
     # The earlier phases had no failsafe (their tests say so): a failsafe mode in the
     # plant's log is the long cut's.
@@ -497,7 +502,7 @@ def test_one_second_mocap_outage_holds_lands_and_the_estimate_recovers(tmp_path)
     recovered = rec.t[back][0] - t0 - T_FAULT - 1.0
     assert recovered < 0.1
     descent, drift = _descent_and_drift(truth, T_FAULT)
-    assert descent < 1.0 and drift < 1.0
+    assert descent < FALL_VZ and drift < 1.0
     assert truth.landed[-1] and not truth.armed[-1]
     assert rec.mode[-1] == "disarmed"
     print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; 1 s mocap outage: hold after {tr[0][0] - t0 - T_FAULT:.3f} s, land after "
@@ -543,7 +548,7 @@ def test_permanent_mocap_loss_lands_blind_and_disarms(clock_jumps_then_mocap_los
     assert [x[1] for x in tr[:2]] == ["hold", "land"] and tr[1][3], tr
     assert rec.est_health[-1] == "lost"
     descent, drift = _descent_and_drift(truth, T_LOSS)
-    assert descent < 1.0 and drift < 1.5
+    assert descent < FALL_VZ and drift < 1.5
     assert truth.landed[-1] and not truth.armed[-1]
     down = truth.t[np.nonzero(~truth.armed & (truth.t > T_LOSS))[0][0]] - T_LOSS
     print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; permanent mocap loss: land after {tr[1][0] - t0 - T_LOSS:.3f} s, disarmed on the "

@@ -21,7 +21,10 @@ from fields.graph import Graph
 from fields.parse import ExpressionError, parse_expression
 
 SEED = 2024
-SHORT = {"natnet": 800, "mavlink": 500, "field": 1200, "config": 800, "zenoh": 1200}
+# About 4 s of one core per surface (inputs cost 4-23 ms each, most of it generating
+# them): enough for both sides of each surface and the mutators' every kind; the search
+# for new defects is the campaigns' job.
+SHORT = {"natnet": 250, "mavlink": 250, "field": 800, "config": 600, "zenoh": 600}
 
 # (target, seed): runs that found a defect within their first 300 inputs.
 REGRESSION_SEEDS = [("field", 13), ("field", 25), ("config", 2), ("config", 3), ("zenoh", 3),
