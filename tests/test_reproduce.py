@@ -41,4 +41,6 @@ def test_reproduce_every_row_passes(tmp_path, capsys):
     for name in ("fig3_flow_derivatives.png", "fig4_limit_cycle.png", "fig6_log_spiral.png",
                  "fig8_obstacle.png", "speed_sweep.png"):
         assert (tmp_path / name).stat().st_size > 20_000
-    assert res["wall_s"] < 120
+    # How long it took is a figure, not a check: the suite runs it at nice 10 beside the
+    # flights, where it took 56 s on an idle 2-core machine and 107 s with a core busy.
+    print(f"reproduce wall time {res['wall_s']:.0f} s")
