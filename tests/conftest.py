@@ -30,7 +30,6 @@ FLIGHT_LANES = {
 }
 LANES = sorted(set(FLIGHT_LANES.values()))
 LOCKSTEP_NICE = 10
-_niced = False
 
 
 def _worker_index(workerid: str) -> int:
@@ -38,11 +37,9 @@ def _worker_index(workerid: str) -> int:
 
 
 def pytest_runtest_setup(item):
-    global _niced
-    if (not _niced and item.path.name not in FLIGHT_LANES
-            and hasattr(item.config, "workerinput")):
+    if (item.path.name not in FLIGHT_LANES and hasattr(item.config, "workerinput")
+            and os.nice(0) < LOCKSTEP_NICE):
         os.nice(LOCKSTEP_NICE)  # inherited by the processes its tests start
-        _niced = True
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -57,8 +54,8 @@ def pytest_xdist_make_scheduler(config, log):
             # Flight workers take a lane first; the others anything but a lane, unless
             # only lanes are left (never while both flight workers live).
             pick = next((scope for scope in self.workqueue if (scope in LANES) == flights),
-                        None) if self.workqueue else None
-            if pick is not None and pick != next(iter(self.workqueue)):
+                        None)
+            if pick is not None:
                 self.workqueue.move_to_end(pick, last=False)
             super()._assign_work_unit(node)
 
