@@ -112,8 +112,9 @@ def slow(sample):  # a ground station that takes half a second per sample
     time.sleep(0.5)
 sub = s.declare_subscriber("flatfield/**", slow)
 print("subscribed", flush=True)
-time.sleep(float(sys.argv[2]))
-print("received", n, flush=True)
+t0 = time.monotonic()
+sys.stdin.read()  # subscribed until the test closes our stdin
+print("received", n, "in", round(time.monotonic() - t0, 1), flush=True)
 os._exit(0)  # samples still queued behind the slow callback would hold the exit
 """
 
@@ -154,8 +155,8 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
     with fleet(tmp_path, [limit_cycle()], region=ARENA) as f:
         gs = GroundStation(ZenohConfig(mode="client", connect=f.router))
         got, sub = _state_recorder(gs, "uav1")
-        slow = subprocess.Popen([sys.executable, "-c", SLOW_GROUND_STATION, f.router, "14"],
-                                stdout=subprocess.PIPE, text=True)
+        slow = subprocess.Popen([sys.executable, "-c", SLOW_GROUND_STATION, f.router],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         try:
             _wait_mode(got, "follow", 40.0)
             assert slow.stdout.readline().strip() == "subscribed"
@@ -171,7 +172,10 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
             t_answered = time.monotonic()
             time.sleep(2.0)
             final = gs.show_field("uav1")
-            out, _ = slow.communicate(timeout=30)
+            # Read through the pipe's reader (readline above may hold what follows).
+            slow.stdin.close()
+            slow.wait(timeout=30)
+            out = slow.stdout.read()
             assert not f.dead(), {n: f.log(n)[-1500:] for n in f.dead()}
         finally:
             sub.undeclare()
@@ -206,10 +210,10 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
     tw = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t_answered)
     rad = radial_error(truth.position[tw])
     assert np.abs(rad).max() < 0.1
-    slow_n = int(out.split()[-1])
+    _, slow_n, _, slow_s = out.split()
     print(f"field flood: {len(answers)} requests in {t1 - t0:.1f} s -> {len(accepted)} accepted "
           f"(v2..v{final.version}), {len(busy)} busy, {len(refused)} refused; all answered "
           f"{t_answered - t1:.1f} s after the last; control rate held {held * 100:.1f} % "
           f"(p99 period {np.percentile(period, 99) * 1e3:.1f} ms, max {period.max() * 1e3:.1f} ms); state samples lost to the "
-          f"healthy ground station {gaps}; the slow one took {slow_n} in 14 s; radial error "
+          f"healthy ground station {gaps}; the slow one took {slow_n} in {slow_s} s; radial error "
           f"max {np.abs(rad).max() * 1e3:.0f} mm (radius changes of up to 5 cm included)")
