@@ -26,6 +26,7 @@ import json
 import logging
 import math
 import multiprocessing
+import os
 import resource
 import selectors
 import time
@@ -61,6 +62,13 @@ ORIGIN_WAIT = 1.0  # s for GPS_GLOBAL_ORIGIN after asking (the autopilots answer
 MAV_CMD_REQUEST_MESSAGE = 512
 MSG_GPS_GLOBAL_ORIGIN = 49
 HANDOVER_WAIT = 10.0  # s for the autopilot to take its LAND mode once asked
+# The certifier's niceness: it shares the service's scheduling group (a session's
+# autogroup, a systemd unit's cgroup), where at the service's priority each second it
+# certifies would be taken from the control loop's share. Measured on 2 cores beside
+# three busy processes, a 200 Hz loop of 25 % of a core while a process of its group
+# spun: at nice 0 14 % of its periods missed and 3.0 ms late at the median; at nice 10
+# none missed, 0.13 ms (0.11 with no such process).
+CERT_NICE = 10
 # Exit codes of a stop in flight: 0 the vehicle ended disarmed; the others leave it armed
 # with the autopilot landing it, or (worse) not even that. systemd's TimeoutStopSec (60 s)
 # covers flight.land_timeout (30 s) + HANDOVER_WAIT.
@@ -319,9 +327,11 @@ class CompanionService:
         # Certification is numpy-heavy Python (tens to hundreds of ms): in a thread it
         # would hold the GIL long enough to starve the control loop and the mocap socket
         # (measured: a 150 ms pose gap, a coasting failsafe, on a loaded 2-core machine),
-        # so it runs in a process of its own; only compiling the accepted field's code
-        # (a few ms) is left to the bridge's thread, so the loop never compiles.
-        self._cert_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        # so it runs in a process of its own, below the service's priority (CERT_NICE);
+        # only compiling the accepted field's code (a few ms) is left to the bridge's
+        # thread, so the loop never compiles.
+        self._cert_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                              initializer=os.nice, initargs=(CERT_NICE,))
         await loop.run_in_executor(self._cert_pool, check, b"{}")  # start it now, not mid-flight
 
         def validate(payload: bytes):  # bridge worker thread
@@ -372,8 +382,15 @@ class CompanionService:
         while inbox:
             kind, item = inbox.popleft()
             if kind == "pose":
-                if core.on_pose(item) in ("fused", "reset"):
+                verdict = core.on_pose(item)
+                if verdict in ("fused", "reset"):
                     self._last_pose = item
+                if verdict == "reset":  # rare, and what a flight's review looks for
+                    self.flightlog.event(item.t, "estimator", "estimator re-initialised on "
+                                         "the mocap: a run of consistent outliers",
+                                         position=item.position)
+                    log.warning("estimator re-initialised on the mocap at [%s]",
+                                ", ".join(f"{x:.2f}" for x in item.position))
             else:
                 core.on_imu(*item)
 

@@ -220,6 +220,50 @@ class _Phases:
             self.rec, self.truth = read_flight(runs[0]), read_truth(self.folder / "truth.csv")
 
 
+def _hostile_mocap(v, group: str) -> dict:
+    """For 4 s a second sender floods the NatNet multicast group at 5x the frame rate
+    with NaN and denormalised quaternions, a wrong rigid-body id, single 1 m jumps, a
+    frozen (repeated) frame and absurd timestamps; 1 s after. Returns the window and
+    what was sent, by kind."""
+    from fields.paper import CENTRE, RADIUS
+    from sitl_plant.natnet import MocapFrame, RigidBodySample, encode_frame, ned_to_motive
+
+    sent: dict[str, int] = {}
+    on_circle = (CENTRE[0] + RADIUS, CENTRE[1], CENTRE[2])
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < 4.0:
+            k += 1
+            # Single 1 m jumps 10 times a second; the rest a flood of the other kinds.
+            kind = "jump" if k % 60 == 0 else ("nan", "denormalised", "wrong_id", "frozen",
+                                               "clock")[k % 5]
+            pos, q = ned_to_motive(on_circle, (1.0, 0.0, 0.0, 0.0))
+            rb_id, frame_no, t_exp = 1, 10**7 + k, 0.0
+            if kind == "nan":
+                q = (math.nan, q[1], q[2], q[3])
+            elif kind == "denormalised":
+                q = (0.0, 0.0, 0.0, 2.0)
+            elif kind == "wrong_id":
+                rb_id = 7
+            elif kind == "frozen":
+                frame_no = 1
+            elif kind == "clock":
+                t_exp = 1e9
+            elif kind == "jump":  # 1 m outside the circle
+                pos = (pos[0] + 1.0, pos[1], pos[2])
+            frame = MocapFrame(frame_no, t_exp, t_exp, (RigidBodySample(rb_id, pos, q, 0.0, True),))
+            tx.sendto(encode_frame(frame), (group, v.ports["data"]))
+            sent[kind] = sent.get(kind, 0) + 1
+            time.sleep(1 / 600)
+        t1 = time.monotonic()
+    time.sleep(1.0)
+    assert v.companion.poll() is None
+    return {"t0": t0, "t1": t1, "sent": sent}
+
+
 def _lossy(v, relay) -> dict:
     """20 % lost, 10 % duplicated, 10 % reordered each way for 8 s; 1 s clean after."""
     before = relay.dropped, relay.duplicated, relay.reordered
@@ -253,19 +297,23 @@ def _link_cuts(v, relay) -> dict:
 @pytest.fixture(scope="module")
 def relayed(tmp_path_factory):
     """One flight with a :class:`_Relay` in front of the service's MAVLink port, the
-    MAVLink faults in turn once it is on the field: a lossy link, then the link cuts --
-    last, as the long one ends in the autopilot's failsafe. Each test looks at its own
-    phase's window of the flight log and the truth (the hostile mocap frames fly alone:
-    their test reads the whole flight's pose counts). Returns the :class:`_Phases`, the
-    flight log and truth read."""
+    faults in turn once it is on the field: hostile mocap frames, a lossy link, then the
+    link cuts -- last, as the long one ends in the autopilot's failsafe. Each test looks
+    at its own phase's window of the flight log and the truth; the pose counts, logged at
+    the stop, are the flight's (the other phases send no bad frame). Mocap on a
+    multicast group of its own, as the hostile sender needs. Returns the
+    :class:`_Phases`, the flight log and truth read."""
     folder = tmp_path_factory.mktemp("relayed")
     port = free_port()
     relay = _Relay(port)
+    group = f"239.255.{random.randint(1, 250)}.{random.randint(1, 250)}"
     f = _Phases(folder)
     try:
-        with solo(folder, {"link": {"url": f"udpin:127.0.0.1:{port}"}},
-                  mavlink_port=relay.port) as v:
+        with solo(folder, {"link": {"url": f"udpin:127.0.0.1:{port}"},
+                           "mocap": {"multicast": group}},
+                  ("--natnet-multicast", group), mavlink_port=relay.port) as v:
             f.run("take-off to the field", lambda: _on_field(v))
+            f.run("hostile mocap", lambda: _hostile_mocap(v, group))
             f.run("lossy link", lambda: _lossy(v, relay))
             f.run("link cuts", lambda: _link_cuts(v, relay))
     finally:
@@ -305,68 +353,33 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(rela
     print(f"longest flight-log gap from the cuts on {_log_gap(rec, m['t_start']) * 1e3:.1f} ms; "
           f"dropped {m['dropped']} MAVLink datagrams; after the long cut: {after}; "
           f"max descent {descent:.2f} m/s; horizontal drift from the cut {drift:.2f} m")
-    assert "AUTO.LAND" in plant_log or "AUTO.LOITER" in plant_log or "Hold" in plant_log
+    assert "Failsafe: offboard lost" in plant_log, plant_log[-1500:]
 
 
-@pytest.mark.timeout(180)
-def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(tmp_path):
-    """While the vehicle follows the limit cycle, a second sender floods the NatNet
-    multicast group at 5x the frame rate with NaN and denormalised quaternions, a wrong
-    rigid-body id, single 1 m jumps, a frozen (repeated) frame and absurd timestamps.
-    The flight goes on in the field, no failsafe, each kind counted."""
-    from fields.paper import CENTRE, RADIUS, radial_error
-    from sitl_plant.natnet import MocapFrame, RigidBodySample, encode_frame, ned_to_motive
+@pytest.mark.timeout(240)
+def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(relayed):
+    """While the vehicle follows the limit cycle, hostile frames on the NatNet group
+    (:func:`_hostile_mocap`): the flight goes on in the field, no failsafe, each kind
+    counted."""
+    from fields.paper import radial_error
 
-    group = f"239.255.{random.randint(1, 250)}.{random.randint(1, 250)}"
-    sent = {}
-    with solo(tmp_path, {"mocap": {"multicast": group}}, ("--natnet-multicast", group)) as v, \
-            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
-        p, comp = v.ports, v.companion
-        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
-        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-        _on_field(v)
-        t0 = time.monotonic()
-        k = 0
-        on_circle = (CENTRE[0] + RADIUS, CENTRE[1], CENTRE[2])
-        while time.monotonic() - t0 < 4.0:
-            k += 1
-            # Single 1 m jumps 10 times a second; the rest a flood of the other kinds.
-            kind = "jump" if k % 60 == 0 else ("nan", "denormalised", "wrong_id", "frozen",
-                                               "clock")[k % 5]
-            pos, q = ned_to_motive(on_circle, (1.0, 0.0, 0.0, 0.0))
-            rb_id, frame_no, t_exp = 1, 10**7 + k, 0.0
-            if kind == "nan":
-                q = (math.nan, q[1], q[2], q[3])
-            elif kind == "denormalised":
-                q = (0.0, 0.0, 0.0, 2.0)
-            elif kind == "wrong_id":
-                rb_id = 7
-            elif kind == "frozen":
-                frame_no = 1
-            elif kind == "clock":
-                t_exp = 1e9
-            elif kind == "jump":  # 1 m outside the circle
-                pos = (pos[0] + 1.0, pos[1], pos[2])
-            frame = MocapFrame(frame_no, t_exp, t_exp, (RigidBodySample(rb_id, pos, q, 0.0, True),))
-            tx.sendto(encode_frame(frame), (group, p["data"]))
-            sent[kind] = sent.get(kind, 0) + 1
-            time.sleep(1 / 600)
-        t1 = time.monotonic()
-        time.sleep(3.0)
-        assert comp.poll() is None
-    rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
-    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
+    m = relayed.of("hostile mocap")
+    rec, truth, t0, t1, sent = relayed.rec, relayed.truth, m["t0"], m["t1"], m["sent"]
+    fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")
+          and e.t <= t1 + 1.0]
     assert not fs, fs
-    inside = (rec.t >= t0) & (rec.t <= t1)
-    assert set(rec.mode[inside]) == {"follow"}
+    assert set(rec.mode[(rec.t >= t0) & (rec.t <= t1)]) == {"follow"}
     counts = [e.fields for e in rec.events if e.kind == "stop" and "poses" in e.fields][-1]
     poses, mocap = counts["poses"], counts["mocap"]
     print("sent", sent, "estimator", poses, "receiver", {k: v for k, v in mocap.items() if v})
     assert poses["invalid"] >= 0.8 * (sent["nan"] + sent["denormalised"])
-    assert poses["outlier"] >= 1 and poses["reset"] == 0
+    assert poses["outlier"] >= 1
     assert mocap["missing_body"] >= 0.8 * sent["wrong_id"]
+    # The jumps were rejected as glitches: the filter was not re-initialised on them (the
+    # long link cut later may: the estimate runs on without the autopilot's attitude).
+    resets = [e.t for e in rec.events if e.kind == "estimator" and e.t <= t1 + 1.0]
+    assert not resets, resets
     # Tracking on the truth through the flood (clock aligned on the take-off).
-    truth = read_truth(tmp_path / "truth.csv")
     t_plant0 = _clock_offset(truth, rec, 0.0)
     w = (truth.t + t_plant0 >= t0) & (truth.t + t_plant0 <= t1)
     rad = radial_error(truth.position[w])

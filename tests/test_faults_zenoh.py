@@ -7,9 +7,11 @@ are zenoh sessions in this process or (the slow one) a process of their own.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +21,7 @@ from companion.lab.demo import _clock_offset, _spawn, read_truth
 from companion.adapters.flightlog import read_flight
 from companion.ground.station import GroundStation
 from companion.lab.loopback import fleet
+from companion.service import CERT_NICE
 from fields.paper import limit_cycle, radial_error
 from realtime import RATE_FLOOR, STALL_S
 
@@ -119,6 +122,21 @@ os._exit(0)  # samples still queued behind the slow callback would hold the exit
 """
 
 
+def _busiest_child(pid: int) -> dict:
+    """The child process of `pid` that has used the most CPU: its pid, CPU s and nice."""
+    tick = os.sysconf("SC_CLK_TCK")
+    best = {"pid": None, "cpu_s": -1.0, "nice": None}
+    for child in Path(f"/proc/{pid}/task/{pid}/children").read_text().split():
+        try:
+            stat = Path(f"/proc/{child}/stat").read_text().rpartition(")")[2].split()
+        except OSError:
+            continue
+        cpu = (int(stat[11]) + int(stat[12])) / tick  # utime, stime (fields 14, 15)
+        if cpu > best["cpu_s"]:
+            best = {"pid": int(child), "cpu_s": cpu, "nice": int(stat[16])}  # field 19
+    return best
+
+
 def _flood(gs: GroundStation, seconds: float, every: float) -> list[tuple[str, object]]:
     """Field updates fired every `every` s for `seconds`, none waited for: a third valid
     (the limit cycle, radius within 5 cm of 1 m), a third infeasible (9 m/s), a third
@@ -170,6 +188,7 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
                 answers.append((kind, FieldDecision.decode(replies[0].ok.payload.to_bytes())
                                 if len(replies) == 1 else None))
             t_answered = time.monotonic()
+            certifier = _busiest_child(f.procs["uav1"].pid)
             time.sleep(2.0)
             final = gs.show_field("uav1")
             # Read through the pipe's reader (readline above may hold what follows).
@@ -190,6 +209,8 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
     assert all("keeping field v" in d.reason for _, d in refused)
     assert sorted(d.version for d in accepted) == list(range(2, 2 + len(accepted)))
     assert final.version == 1 + len(accepted)
+    # The certifications ran below the control loop's priority.
+    assert certifier["nice"] == CERT_NICE, certifier
     # The vehicle: following throughout, no failsafe, the loop on time.
     rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
     fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]

@@ -201,10 +201,17 @@ def sample_points(case_id: str, avoid, n=N_POINTS):
     return np.array(out)
 
 
+def by_case(cases):
+    """The cases as parameters, one xdist group each: a case's tests run on one worker,
+    where its reference is built once (lru caches, the module fixture ``evaluated``)
+    instead of on each worker its tests land on (up to 24 s of sympy for a nested spec)."""
+    return [pytest.param(c, marks=pytest.mark.xdist_group(f"sympy-{c}")) for c in cases]
+
+
 # ----------------------------------------------------------------------------- 0. the reference itself
-@pytest.mark.parametrize("case", ["limit_cycle_paper_eq12", "attractor_planar",
-                                  "rotate", "speed_limit",
-                                  "expression_all_functions"])
+@pytest.mark.parametrize("case", by_case(["limit_cycle_paper_eq12", "attractor_planar",
+                                          "rotate", "speed_limit",
+                                          "expression_all_functions"]))
 def test_reference_generic_chain_rule_equals_direct_jacobian_recursion(case):
     """The fast reference (recursion on a generic V, then partials of the concrete V
     substituted) equals the plain Jacobian recursion on the concrete expression."""
@@ -243,7 +250,7 @@ def evaluated():
     return get
 
 
-@pytest.mark.parametrize("case", list(ALL_CASES))
+@pytest.mark.parametrize("case", by_case(ALL_CASES))
 def test_flow_matches_sympy_reference(case, evaluated):
     spec, _ = ALL_CASES[case]
     pts, R = evaluated(case)
@@ -264,7 +271,7 @@ def test_flow_matches_sympy_reference(case, evaluated):
     _record(f"flow[{case}]", worst)
 
 
-@pytest.mark.parametrize("case", list(ALL_CASES))
+@pytest.mark.parametrize("case", by_case(ALL_CASES))
 def test_to_spec_round_trip_and_lower_order(case, evaluated):
     spec, _ = ALL_CASES[case]
     pts, R = evaluated(case)
