@@ -62,7 +62,8 @@ ORIGIN_WAIT = 1.0  # s for GPS_GLOBAL_ORIGIN after asking (the autopilots answer
 MAV_CMD_REQUEST_MESSAGE = 512
 MSG_GPS_GLOBAL_ORIGIN = 49
 HANDOVER_WAIT = 10.0  # s for the autopilot to take its LAND mode once asked
-# The certifier's niceness: it shares the service's scheduling group (a session's
+# How far below the service's priority the certifier runs (a nice increment; under the
+# unit's Nice=-10, at nice 0). It shares the service's scheduling group (a session's
 # autogroup, a systemd unit's cgroup), where at the service's priority each second it
 # certifies would be taken from the control loop's share. Measured on 2 cores beside
 # three busy processes, a 200 Hz loop of 25 % of a core while a process of its group

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import dataclasses
+import gc
 import logging
 import signal
 
@@ -150,6 +151,11 @@ async def _main(cfg: PlantConfig) -> None:
     plant = Plant(cfg)
     try:
         await plant.start()
+        # What start-up built (pymavlink's dialect, numpy, the vehicles) lives as long as
+        # the plant: kept out of the collector's generations, a full collection walks
+        # only what stepping allocates, instead of pausing the real-time loop (measured
+        # in flight: 42 and 53 ms, on an idle machine).
+        gc.freeze()
         log.info("plant running (%d x %s, physics %g Hz, %gx real time); Ctrl-C stops",
                  cfg.vehicles, cfg.autopilot, cfg.physics_rate_hz, cfg.speedup)
         await plant.run(stop)

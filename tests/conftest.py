@@ -17,10 +17,12 @@ import pytest
 # so that on a busy machine the flights' processes get the CPU first (measured on a
 # 2-core machine with one core kept busy and three workers at nice 0: a take-off held for
 # a 0.16 s mocap gap). A worker nices itself before its first lockstep test, which on a
-# flight worker comes after its lane (lanes are handed out first). The lanes hold about
-# equal flight time. Flights shared by several tests (module-scoped fixtures in
-# test_faults.py and test_bringup.py) rely on a module's tests running together, which a
-# lane (one work unit) keeps.
+# flight worker comes after its lane (lanes are handed out first). Where the kernel
+# shares the CPU by session (autogroup), each flight process, started in a session of
+# its own, is a group of its own, and the niceness orders only the workers' own group.
+# The lanes hold about equal flight time. Flights shared by several tests
+# (module-scoped fixtures in test_faults.py and test_bringup.py) rely on a module's
+# tests running together, which a lane (one work unit) keeps.
 FLIGHT_LANES = {
     "test_faults.py": "flights-a", "test_plant_mavlink.py": "flights-a",
     "test_landing_flights.py": "flights-a",

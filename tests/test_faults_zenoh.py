@@ -189,6 +189,7 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
                                 if len(replies) == 1 else None))
             t_answered = time.monotonic()
             certifier = _busiest_child(f.procs["uav1"].pid)
+            service_nice = os.getpriority(os.PRIO_PROCESS, f.procs["uav1"].pid)
             time.sleep(2.0)
             final = gs.show_field("uav1")
             # Read through the pipe's reader (readline above may hold what follows).
@@ -210,7 +211,7 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
     assert sorted(d.version for d in accepted) == list(range(2, 2 + len(accepted)))
     assert final.version == 1 + len(accepted)
     # The certifications ran below the control loop's priority.
-    assert certifier["nice"] == CERT_NICE, certifier
+    assert certifier["nice"] == min(19, service_nice + CERT_NICE), (service_nice, certifier)
     # The vehicle: following throughout, no failsafe, the loop on time.
     rec = read_flight(next((tmp_path / "flights").glob("uav1-*")))
     fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
