@@ -8,7 +8,6 @@ import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -71,28 +70,3 @@ def test_the_plant_never_imports_the_companion():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
-
-
-def test_a_spawned_plant_is_put_ahead_of_the_machine_where_allowed():
-    """companion.lab.demo.plant_ahead: where it says it could, the process and its
-    session's scheduling group run at PLANT_NICE; where not, the process is as it was."""
-    from companion.lab.demo import PLANT_NICE, plant_ahead
-
-    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
-                         start_new_session=True)
-    try:
-        before = os.getpriority(os.PRIO_PROCESS, p.pid)
-        allowed = plant_ahead(p.pid)
-        nice = os.getpriority(os.PRIO_PROCESS, p.pid)
-        group = Path(f"/proc/{p.pid}/autogroup")
-        print(f"plant ahead: allowed {allowed}, nice {before} -> {nice}"
-              + (f", {group.read_text().strip()}" if group.exists() else ""))
-        if allowed:
-            assert nice == PLANT_NICE
-            if group.exists():
-                assert group.read_text().split()[-1] == str(PLANT_NICE)
-        else:
-            assert nice == before
-    finally:
-        p.kill()
-        p.wait()

@@ -15,7 +15,7 @@ import time
 import pytest
 
 from companion.config import config_from_dict, describe
-from companion.lab.demo import free_port, plant_ahead
+from companion.lab.demo import free_port
 from companion.adapters.flightlog import read_flight
 
 pytestmark = pytest.mark.timeout(120)
@@ -38,7 +38,6 @@ def test_companion_speaks_sd_notify_and_stops_orderly_on_sigterm(tmp_path):
                               f"udp://127.0.0.1:{ports['mavlink']}?local={ports['local']}",
                               "--natnet", f"127.0.0.1:{ports['natnet']}:{ports['data']}"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    plant_ahead(plant.pid)
     comp = subprocess.Popen([sys.executable, "-m", "companion", "companion", "--config",
                              str(tmp_path / "uav1.toml")], env=env, stdout=subprocess.DEVNULL,
                             stderr=open(tmp_path / "companion.log", "w"))

@@ -98,8 +98,7 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
         p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
         plant = _spawn([sys.executable, "-m", "sitl_plant",
                         "--mavlink", f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}",
-                        "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}"], Path(tmp) / "plant.log",
-                       plant=True)
+                        "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}"], Path(tmp) / "plant.log")
         cfg = config_from_dict({
             "control": {"rate_hz": rate_hz},
             "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},

@@ -110,38 +110,11 @@ def _config(opts: DemoOptions, ports: dict, out: Path) -> dict:
     }
 
 
-def _spawn(argv: list[str], logfile: Path, *, plant: bool = False) -> subprocess.Popen:
-    """A process in a session of its own, its output to ``logfile``; a ``plant`` is put
-    ahead of this machine's other work (:func:`plant_ahead`)."""
+def _spawn(argv: list[str], logfile: Path) -> subprocess.Popen:
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     f = open(logfile, "w")
-    p = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env,
-                         start_new_session=True)
-    if plant:
-        plant_ahead(p.pid)
-    return p
-
-
-# The plant's priority where the machine allows it (root, CAP_SYS_NICE). It stands in for
-# a vehicle and a mocap system, which have processors of their own and never wait for the
-# companion's: starved of CPU here, it falls behind real time, drops the backlog, and the
-# service rightly coasts and holds (measured on a 2-core machine running the suite: a
-# 3-vehicle plant 0.27 s behind, a solo one 0.73 s, each ending a flight in a hold).
-# The service is left at its own priority: how it flies on a busy machine is under test.
-PLANT_NICE = -10
-
-
-def plant_ahead(pid: int) -> bool:
-    """Raise the plant process `pid` to PLANT_NICE: its own niceness (threads it starts
-    inherit it) and its session's scheduling group where the kernel has one (autogroup,
-    where CPU is shared between sessions first). False where not allowed: it runs as is."""
-    try:
-        os.setpriority(os.PRIO_PROCESS, pid, PLANT_NICE)
-    except OSError:
-        return False
-    with contextlib.suppress(OSError):
-        Path(f"/proc/{pid}/autogroup").write_text(str(PLANT_NICE))
-    return True
+    return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env,
+                            start_new_session=True)
 
 
 def _stop(p: subprocess.Popen, timeout: float = 20.0) -> int | None:
@@ -257,8 +230,7 @@ def run_demo(opts: DemoOptions, log=print) -> dict:
     plant = _spawn([sys.executable, "-m", "sitl_plant", "--autopilot", opts.autopilot,
                     "--mavlink", f"udp://127.0.0.1:{ports['mavlink']}?local={ports['plant_local']}",
                     "--natnet", f"127.0.0.1:{ports['natnet']}:{ports['natnet_data']}",
-                    "--truth", str(truth_path), "--seed", str(opts.seed)], out / "plant.log",
-                   plant=True)
+                    "--truth", str(truth_path), "--seed", str(opts.seed)], out / "plant.log")
     plant_t0 = time.monotonic()
     companion = _spawn([sys.executable, "-m", "companion", "companion", "--config",
                         str(cfg_path)], out / "companion.log")

@@ -93,7 +93,7 @@ def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dic
     f = Fleet(folder, f"tcp/127.0.0.1:{router_port}")
 
     def spawn(name: str, argv: list[str]) -> None:
-        f.procs[name] = _spawn(argv, folder / f"{name}.log", plant=name == "plant")
+        f.procs[name] = _spawn(argv, folder / f"{name}.log")
 
     try:
         spawn("router", [sys.executable, "-m", "companion", "router", "--listen", f.router])
@@ -169,8 +169,7 @@ def solo(folder: Path, config: dict | None = None, plant_args: tuple = (), *,
     plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
                     f"udp://127.0.0.1:{mavlink_port or p['mavlink']}?local={p['local']}",
                     "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}",
-                    "--truth", str(folder / "truth.csv"), *plant_args], folder / "plant.log",
-                   plant=True)
+                    "--truth", str(folder / "truth.csv"), *plant_args], folder / "plant.log")
     comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
                    str(folder / "uav1.toml")], folder / "companion.log")
     try:
