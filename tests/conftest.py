@@ -3,9 +3,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import os
 import socket
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -32,6 +34,13 @@ FLIGHT_LANES = {
 }
 LANES = sorted(set(FLIGHT_LANES.values()))
 LOCKSTEP_NICE = 10
+# A fleet flight (a router, a plant stepping three vehicles, three services: about 1.1
+# cores) overcommits a 2-core machine beside the other lane's flight and the lockstep
+# work, and its services starve (measured on an idle run: tick jitter p99 41 ms, 93 of
+# their 100 Hz, a coasting hold at take-off). A test marked ``machine`` runs alone: it
+# holds the machine lock exclusively, every other test shares it. Taken outside
+# pytest-timeout's protocol, so waiting for the lock is not counted as the test's time.
+MACHINE_MARK = "machine"
 
 
 def _worker_index(workerid: str) -> int:
@@ -42,6 +51,36 @@ def pytest_runtest_setup(item):
     if (item.path.name not in FLIGHT_LANES and hasattr(item.config, "workerinput")
             and os.nice(0) < LOCKSTEP_NICE):
         os.nice(LOCKSTEP_NICE)  # inherited by the processes its tests start
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", f"{MACHINE_MARK}: runs with no other test beside it")
+
+
+def _machine_files(config) -> tuple[Path, Path]:
+    """The lock files every worker of this run shares (in the run's temporary root)."""
+    base = config._tmp_path_factory.getbasetemp()
+    root = base.parent if hasattr(config, "workerinput") else base
+    return root / "machine.gate", root / "machine.lock"
+
+
+@pytest.hookimpl(hookwrapper=True, tryfirst=True)
+def pytest_runtest_protocol(item, nextitem):
+    """Readers pass the gate, share the lock, and leave the gate; a ``machine`` test
+    closes the gate (no new reader), then waits for the readers to end: writers are
+    not starved by a stream of short tests."""
+    gate_path, lock_path = _machine_files(item.config)
+    exclusive = item.get_closest_marker(MACHINE_MARK) is not None
+    with open(gate_path, "a") as gate, open(lock_path, "a") as lock:
+        fcntl.flock(gate, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        fcntl.flock(lock, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
+        if not exclusive:
+            fcntl.flock(gate, fcntl.LOCK_UN)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+            fcntl.flock(gate, fcntl.LOCK_UN)
 
 
 @pytest.hookimpl(tryfirst=True)
