@@ -13,12 +13,12 @@ import pytest
 
 # Real-time flights (a service and a plant process, about half a core together, plus the
 # test) run in two serial lanes, each on a worker of its own (gw0, gw1); the lockstep and
-# unit tests go to a third worker (gw2) and to the flight workers once their lane is done
-# (pyproject: -n 3 --dist loadgroup, the scheduler below). A flight is mostly waiting, so
-# two of them leave a core free for the lockstep work. The lockstep tests run at nice 10,
-# so that on a busy machine the flights' processes get the CPU first (measured on a
-# 2-core machine with one core kept busy and three workers at nice 0: a take-off held for
-# a 0.16 s mocap gap). A worker nices itself before its first lockstep test, which on a
+# unit tests go to the workers once their lane is done (pyproject: -n 2 --dist
+# loadgroup, the scheduler below). A third worker running them beside the lanes was
+# about two minutes faster on a 2-core machine (409 against 544 s), but starved the flights (their
+# loops at 200-226 Hz instead of about 300, tick jitter p99 3-4.5 ms, coasting holds).
+# The lockstep tests run at nice 10, so that on a busy machine the flights' processes get
+# the CPU first. A worker nices itself before its first lockstep test, which on a
 # flight worker comes after its lane (lanes are handed out first). Where the kernel
 # shares the CPU by session (autogroup), each flight process, started in a session of
 # its own, is a group of its own, and the niceness orders only the workers' own group.
