@@ -15,8 +15,9 @@ import pytest
 # test) run in two serial lanes, each on a worker of its own (gw0, gw1); the lockstep and
 # unit tests go to the workers once their lane is done (pyproject: -n 2 --dist
 # loadgroup, the scheduler below). A third worker running them beside the lanes was
-# about two minutes faster on a 2-core machine (409 against 544 s), but starved the flights (their
-# loops at 200-226 Hz instead of about 300, tick jitter p99 3-4.5 ms, coasting holds).
+# about two minutes faster on a 2-core machine (409 against 544 s), but starved the
+# flights (their loops at 200-226 Hz instead of about 300, tick jitter p99 3-4.5 ms,
+# coasting holds).
 # The lockstep tests run at nice 10, so that on a busy machine the flights' processes get
 # the CPU first. A worker nices itself before its first lockstep test, which on a
 # flight worker comes after its lane (lanes are handed out first). Where the kernel
