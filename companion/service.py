@@ -107,6 +107,11 @@ def load_field(spec: str) -> Field:
         raise ServiceError(f"field.spec: {spec}: {exc}") from None
 
 
+def _xyz(v) -> str:
+    """A position for the log: its components to the centimetre."""
+    return ", ".join(f"{x:.2f}" for x in v)
+
+
 def certify_region(cfg: Config) -> Box:
     """Where a field must be feasible: the configured certification box."""
     return Box(tuple(cfg.field.region_min), tuple(cfg.field.region_max), step=0.1)
@@ -391,7 +396,7 @@ class CompanionService:
                                          "the mocap: a run of consistent outliers",
                                          position=item.position)
                     log.warning("estimator re-initialised on the mocap at [%s]",
-                                ", ".join(f"{x:.2f}" for x in item.position))
+                                _xyz(item.position))
             else:
                 core.on_imu(*item)
 
@@ -511,7 +516,7 @@ class CompanionService:
             self._touchdown_seen = td.t
             self.flightlog.event(td.t, "touchdown", "touchdown: spooling down, then the disarm",
                                  position=td.position, thrust=td.thrust0)
-            log.info("touchdown at [%s]: spooling down", ", ".join(f"{x:.2f}" for x in td.position))
+            log.info("touchdown at [%s]: spooling down", _xyz(td.position))
         self._watch_prearm()
         for action in out.actions:
             # The supervisor asks for an action on every tick until it sees the result;

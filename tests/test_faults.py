@@ -229,7 +229,8 @@ def _hostile_mocap(v, group: str) -> dict:
     from sitl_plant.natnet import MocapFrame, RigidBodySample, encode_frame, ned_to_motive
 
     sent: dict[str, int] = {}
-    on_circle = (CENTRE[0] + RADIUS, CENTRE[1], CENTRE[2])
+    on_circle = ned_to_motive((CENTRE[0] + RADIUS, CENTRE[1], CENTRE[2]),
+                              (1.0, 0.0, 0.0, 0.0))  # Motive position and quaternion
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
         tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
@@ -240,7 +241,7 @@ def _hostile_mocap(v, group: str) -> dict:
             # Single 1 m jumps 10 times a second; the rest a flood of the other kinds.
             kind = "jump" if k % 60 == 0 else ("nan", "denormalised", "wrong_id", "frozen",
                                                "clock")[k % 5]
-            pos, q = ned_to_motive(on_circle, (1.0, 0.0, 0.0, 0.0))
+            pos, q = on_circle
             rb_id, frame_no, t_exp = 1, 10**7 + k, 0.0
             if kind == "nan":
                 q = (math.nan, q[1], q[2], q[3])
