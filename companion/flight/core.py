@@ -37,6 +37,11 @@ __all__ = ["FlightCore", "TickOutput"]
 TOUCHDOWN_SPEED = 0.25  # m/s: final descent once the landing trajectory has ended
 LAST_DECIMETRE = 0.1  # m above the ground: ground effect and contact, nothing is learnt
 HOVER_SETTLE = 1.0  # s in hover before entering the field on its own
+# The longest interval one IMU sample stands for (s): the hover, drag and wind filters
+# step by the time since the previous sample, whatever rate the autopilot streams at
+# (asked for 100 Hz; a slow serial link or an autopilot's own cap may give less), and a
+# sample after a pause in the stream (a lost link, a restart) counts as this much.
+IMU_MAX_DT = 0.2
 # Members as module globals for the tick's path: looking a member up on its enum class
 # costs ~0.1 us each time.
 _CONNECTING, _TAKEOFF, _HOVER = FlightMode.CONNECTING, FlightMode.TAKEOFF, FlightMode.HOVER
@@ -98,6 +103,7 @@ class FlightCore:
         self.hold_yaw = 0.0
         self.ground_z: float | None = None
         self.touchdown = Touchdown()
+        self._imu_t: float | None = None  # the previous IMU sample's time
         self._reported = 0  # supervisor transitions already handed out with a tick
         self._seen_z: float | None = None  # NED z (m) of the last pose fused
         self.last_t: float | None = None
@@ -141,12 +147,14 @@ class FlightCore:
         acceleration times the period, across the velocity (a 0.2 % change, second order
         in the drag fit, 2 mm/s^2 in the wind). A prediction per sample cost more than
         all the rest of it."""
+        last, self._imu_t = self._imu_t, t
+        dt = 0.0 if last is None else min(max(t - last, 0.0), IMU_MAX_DT)
         self.adapt.on_specific_force(t, accel_body)
         sp = self.last_setpoint
         c = self.cfg.control
         if (sp is None or self.supervisor.mode not in FLYING or self.telemetry.landed
                 or self.touchdown.t is not None):
-            self.wind.decay(0.01)  # on the ground: no wind force on a vehicle held there
+            self.wind.decay(dt)  # on the ground: no wind force on a vehicle held there
             self.estimator.external = self.wind.value
             return
         if sp.saturated:
@@ -162,7 +170,7 @@ class FlightCore:
         (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
         if c.hover_estimation:
             a_z = (r20 * s[0] + r21 * s[1] + r22 * s[2]) + G0
-            self.hover.update(0.01, sp.thrust, r22, a_z)
+            self.hover.update(dt, sp.thrust, r22, a_z)
             chosen = self.hover.curve  # a ThrustCurveChoice's may change; a fixed one never
             if chosen != self.controller.thrust.curve:
                 self.controller.set_thrust_curve(chosen)
@@ -174,10 +182,10 @@ class FlightCore:
         v_body = (r00 * v0 + r10 * v1 + r20 * v2, r01 * v0 + r11 * v1 + r21 * v2,
                   r02 * v0 + r12 * v1 + r22 * v2)  # R^T v
         if c.drag_estimation:
-            self.drag.update(0.01, v_body, s)
+            self.drag.update(dt, v_body, s)
             self.estimator.drag = self.drag.value
         if c.wind_estimation:
-            self.wind.update(0.01, R, s, sp.thrust_n / self.mass, v_body, self.drag.value)
+            self.wind.update(dt, R, s, sp.thrust_n / self.mass, v_body, self.drag.value)
             self.estimator.external = self.wind.value
 
     def command(self, t: float, name: str) -> tuple[bool, str]:

@@ -70,7 +70,8 @@ class SimResult:
 class LockstepSim:
     def __init__(self, cfg: Config, field_: Field | None, profile: str = "px4",
                  mocap: MocapModel | None = None, seed: int = 0, start=(0.0, 0.0, 0.0),
-                 plant: Vehicle | None = None, keep_ticks: bool = False) -> None:
+                 plant: Vehicle | None = None, keep_ticks: bool = False,
+                 telemetry_hz: float = 100.0) -> None:
         self.cfg = cfg
         self.core = FlightCore(cfg, field_)
         self.plant = plant or Vehicle(profile=profile, position=tuple(start))
@@ -92,6 +93,7 @@ class LockstepSim:
         self.keep_ticks = keep_ticks
         self.forward_dt = 1.0 / cfg.mocap.forward_hz
         self.tick_dt = 1.0 / cfg.control.rate_hz
+        self.telemetry_dt = 1.0 / telemetry_hz  # ATTITUDE and HIGHRES_IMU, as streamed
         self._queue: deque = deque()
         self.setpoints = 0
         self._seq = 0
@@ -154,7 +156,7 @@ class LockstepSim:
             if t >= next_tel:
                 core.on_telemetry(self._telemetry(t))
                 core.on_imu(t, plant.imu().accel)
-                next_tel += 0.01
+                next_tel += self.telemetry_dt
             if t >= next_tick:
                 if on_tick is not None:
                     on_tick(self, t)
