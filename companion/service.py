@@ -78,9 +78,17 @@ EXIT_LEFT_ARMED = 4
 HEARTBEAT_WAIT = 30.0  # s: for the autopilot's first HEARTBEAT at start
 
 # Telemetry the core needs, and the rates it asks for (Hz) with SET_MESSAGE_INTERVAL.
-STREAMS = {30: 100.0,   # ATTITUDE: body rates for the estimator
+# Body rates and specific force at 50 Hz, not 100: the limit cycle in lockstep tracked
+# as well with the same identified lags (PX4 profile radial RMS 2.9 -> 2.8 mm, max 10.5
+# -> 10.9 mm; ArduPilot 1.9 -> 1.8 and 5.2 -> 4.8 mm), the hover, drag and wind filters
+# step by the samples' own interval (FlightCore.on_imu), and the link carries 100
+# messages a second less (HIGHRES_IMU alone at 100 Hz is 7.4 kB/s, more than a 57600
+# baud telemetry radio moves). The service's CPU in `bench cpu` at 200 Hz: 1.1 points
+# less of a core over three interleaved pairs of runs (-0.7, -3.2, +0.6), within this
+# machine's spread between runs.
+STREAMS = {30: 50.0,    # ATTITUDE: body rates for the estimator
            31: 50.0,    # ATTITUDE_QUATERNION
-           105: 100.0,  # HIGHRES_IMU: specific force for hover-thrust and drag estimates
+           105: 50.0,   # HIGHRES_IMU: specific force for hover-thrust and drag estimates
            245: 5.0,    # EXTENDED_SYS_STATE: landed state
            32: 20.0}    # LOCAL_POSITION_NED: shown in state, not used for control
 

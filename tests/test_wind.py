@@ -110,10 +110,10 @@ def test_imu_samples_take_the_last_ticks_estimate_without_a_prediction():
 @pytest.mark.parametrize("imu_hz", [100.0, 50.0, 25.0])
 def test_what_was_learnt_fades_over_its_time_constant_at_any_imu_rate(imu_hz):
     """On the ground the estimate fades by the time since the last IMU sample, not by a
-    sample count: an autopilot that streams HIGHRES_IMU at 50 or 25 Hz (a slow link, its
-    own cap) instead of the 100 asked for gives the same time constant. After 0.2 s (four
-    half time constants) under a tenth is left at every rate; counted per sample as
-    100 Hz samples, 0.32 would be left at 50 Hz and 0.66 at 25 Hz (measured)."""
+    sample count: an autopilot that streams HIGHRES_IMU slower than asked (a slow link, its
+    own cap) gives the same time constant. After 0.2 s (four half time constants) under a
+    tenth is left at every rate; with each sample counted as 10 ms, 0.32 would be left at
+    50 Hz and 0.66 at 25 Hz (measured)."""
     sim = LockstepSim(config_from_dict({"flight": {"auto_follow": False}}),
                       fields.from_spec(paper.limit_cycle(1.4)), telemetry_hz=imu_hz)
     sim.run(1.0)

@@ -39,8 +39,8 @@ LAST_DECIMETRE = 0.1  # m above the ground: ground effect and contact, nothing i
 HOVER_SETTLE = 1.0  # s in hover before entering the field on its own
 # The longest interval one IMU sample stands for (s): the hover, drag and wind filters
 # step by the time since the previous sample, whatever rate the autopilot streams at
-# (asked for 100 Hz; a slow serial link or an autopilot's own cap may give less), and a
-# sample after a pause in the stream (a lost link, a restart) counts as this much.
+# (asked in companion.service.STREAMS; a slow link or the autopilot's own cap may give
+# less), and a sample after a pause in the stream (a lost link, a restart) counts as this.
 IMU_MAX_DT = 0.2
 # Members as module globals for the tick's path: looking a member up on its enum class
 # costs ~0.1 us each time.
