@@ -323,3 +323,34 @@ def test_an_update_with_a_broken_covariance_falls_back_to_the_general_solve(kind
         assert close(dx, ref.x.ravel(), rtol=1e-7) and close(kf.P, ref.P, rtol=1e-7)
         off = filterpy_update(P, z * (1 + 1e-3), H, m.R)
         assert not close(dx, off.x.ravel(), rtol=1e-7)
+
+
+def test_the_covariance_steps_once_over_thrust_changes_with_their_mean():
+    """Between two measurements the commanded thrust changes at each control tick: the
+    nominal steps through each constant-thrust piece, the covariance takes one step over
+    the interval, with the textbook F and Q of the mean thrust at the interval's start
+    (the same impulse). Fails on the thrust of either piece alone."""
+    rng = np.random.default_rng(7)
+    params = EstimatorParams()
+    for _ in range(100):
+        est = Estimator(params)
+        est.add_pose(MocapPose(0.0, (0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0), 1))
+        kf = est.kf
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        kf.q, kf.w = tuple(q), tuple(rng.normal(0.0, 2.0, 3))
+        kf.v = tuple(rng.normal(0.0, 1.0, 3))
+        start = (kf.p, kf.v, kf.q, kf.w)
+        f1, f2, dt = rng.uniform(0.0, 20.0), rng.uniform(0.0, 20.0), rng.uniform(1e-3, 0.05)
+        est.set_thrust(0.0, f1)
+        est.set_thrust(dt / 3, f2)
+        est._predict_to(dt)
+        F, Q = textbook_F_Q(params, q, np.array(start[3]), (f1 + 2 * f2) / 3, dt)
+        assert close(kf.F, F) and close(kf.Q, Q)
+        assert not close(kf.F, textbook_F_Q(params, q, np.array(start[3]), f1, dt)[0])
+        assert not close(kf.F, textbook_F_Q(params, q, np.array(start[3]), f2, dt)[0])
+        p, v, qq, w = start
+        p, v, qq = est._step(p, v, qq, w, f1, dt / 3)
+        p, v, qq = est._step(p, v, qq, w, f2, dt - dt / 3)
+        assert (kf.p, kf.v, kf.q) == (p, v, qq)
+

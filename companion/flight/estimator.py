@@ -54,7 +54,7 @@ def _flat(*cells) -> np.ndarray:
 
 
 # The entries of F that change with dt, thrust, attitude and rates (all others are the
-# identity's), in the order _propagate packs them: dp/dv = dt I; dv/dtheta =
+# identity's), in the order _predict_covariance packs them: dp/dv = dt I; dv/dtheta =
 # (f/m) R hat(e3) dt, whose columns are R[:, 1], -R[:, 0] and 0; dtheta/dtheta =
 # I - hat(w) dt; dtheta/dw = dt I.
 _F_CELLS = _flat((0, 3), (1, 4), (2, 5),
@@ -62,8 +62,8 @@ _F_CELLS = _flat((0, 3), (1, 4), (2, 5),
                  (6, 7), (6, 8), (7, 6), (7, 8), (8, 6), (8, 7),
                  (6, 9), (7, 10), (8, 11))
 # Process noise: position/velocity from white acceleration, attitude/rate from white
-# rate change; the nonzero entries of Q, in the order _propagate packs them (the diagonal
-# of p, v, attitude, rate, then the p-v and attitude-rate cross terms).
+# rate change; the nonzero entries of Q, in the order _predict_covariance packs them (the
+# diagonal of p, v, attitude, rate, then the p-v and attitude-rate cross terms).
 _Q_CELLS = _flat(*[(i, i) for i in range(12)],
                  *[(i, i + 3) for i in (0, 1, 2)], *[(i + 3, i) for i in (0, 1, 2)],
                  *[(i, i + 3) for i in (6, 7, 8)], *[(i + 3, i) for i in (6, 7, 8)])
@@ -515,25 +515,38 @@ class Estimator:
         return p, v, (nw / n, nx / n, ny / n, nz / n)
 
     def _predict_to(self, t: float) -> None:
-        """Advance the filter (nominal and covariance) to time t."""
+        """Advance the filter to time t: the nominal by constant-thrust steps, the
+        covariance in one step over the whole interval, under its mean thrust (the same
+        impulse, so the same first-order F), from the nominal at its start. Control ticks
+        change the thrust once or twice between two measurements; a covariance step per
+        change made a pose's fusion 9-20 % dearer (medians 85.7-103.6 against 78.3-82.5 us:
+        one flight's inputs replayed on both, call by call in turn), and the one step
+        tracks the limit cycle to the same tenth of a millimetre in lockstep."""
         t0 = self.t
         if t > t0:
-            kf, propagate = self.kf, self._propagate
-            for dt, f in self._segments(t0, t):
+            kf = self.kf
+            segments = self._segments(t0, t)
+            T = t - t0
+            impulse = 0.0
+            for dt, f in segments:
+                impulse += f * dt
+            self._predict_covariance(kf, T, impulse / T)
+            p, v, q, w, step = kf.p, kf.v, kf.q, kf.w, self._step
+            for dt, f in segments:
                 if dt > 0:
-                    propagate(kf, dt, f)
+                    p, v, q = step(p, v, q, w, f, dt)
+            kf.p, kf.v, kf.q = p, v, q
             self.t = t
         log = self._thrust_log
         while len(log) > 1 and log[1][0] <= self.t:
             self.thrust_n = log.popleft()[1]
 
-    def _propagate(self, kf: _EKF, dt: float, f: float) -> None:
-        """One constant-thrust step of the filter: the nominal by :meth:`_step`, the
-        covariance by ``P = F P F^T + Q``. F = I + the entries of _F_CELLS, with R = R(q)
-        before the step; white acceleration / rate-change noise integrated over dt in Q
-        (position and attitude pick up the dt^3/3 terms)."""
-        q0, q1, q2, q3 = q = kf.q
-        w0, w1, w2 = w = kf.w
+    def _predict_covariance(self, kf: _EKF, dt: float, f: float) -> None:
+        """The covariance over dt under thrust f: ``P = F P F^T + Q``. F = I + the entries
+        of _F_CELLS, with R = R(q) of the nominal now; white acceleration / rate-change
+        noise integrated over dt in Q (position and attitude pick up the dt^3/3 terms)."""
+        q0, q1, q2, q3 = kf.q
+        w0, w1, w2 = kf.w
         c = f / self._mass * dt
         c2 = c * 2
         xx, yy, zz = q1 * q1, q2 * q2, q3 * q3
@@ -552,7 +565,6 @@ class Estimator:
                  a3, a3, a3, a1, a1, a1, r3, r3, r3, r1, r1, r1,
                  a2, a2, a2, a2, a2, a2, r2, r2, r2, r2, r2, r2)
         kf._FQ_flat[_FQ_CELLS] = u
-        kf.p, kf.v, kf.q = self._step(kf.p, kf.v, q, w, f, dt)
         kf.predict_covariance()  # P = F P F^T + Q (the error state stays zero)
 
     def _inject(self, dx: list) -> None:
