@@ -117,17 +117,25 @@ def textbook_F_Q(params, q, w, f, dt):
     return F, Q
 
 
+def _moving_filter(rng, params: EstimatorParams) -> tuple[Estimator, np.ndarray]:
+    """An estimator just initialised, then turned to a random attitude q (returned) with
+    random body rates and velocity."""
+    est = Estimator(params)
+    est.add_pose(MocapPose(0.0, (0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0), 1))
+    kf = est.kf
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    kf.q, kf.w = tuple(q), tuple(rng.normal(0.0, 2.0, 3))
+    kf.v = tuple(rng.normal(0.0, 1.0, 3))
+    return est, q
+
+
 def test_predict_is_filterpys_predict_with_the_models_F_and_Q():
     rng = np.random.default_rng(5)
     params = EstimatorParams()
     for _ in range(300):
-        est = Estimator(params)
-        est.add_pose(MocapPose(0.0, (0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0), 1))
+        est, q = _moving_filter(rng, params)
         kf = est.kf
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        kf.q, kf.w = tuple(q), tuple(rng.normal(0.0, 2.0, 3))
-        kf.v = tuple(rng.normal(0.0, 1.0, 3))
         P0 = random_covariance(rng)
         kf.P = P0.copy()
         f, dt = rng.uniform(0.0, 20.0), rng.uniform(1e-4, 0.05)
@@ -333,23 +341,17 @@ def test_the_covariance_steps_once_over_thrust_changes_with_their_mean():
     rng = np.random.default_rng(7)
     params = EstimatorParams()
     for _ in range(100):
-        est = Estimator(params)
-        est.add_pose(MocapPose(0.0, (0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0), 1))
+        est, q = _moving_filter(rng, params)
         kf = est.kf
-        q = rng.normal(size=4)
-        q /= np.linalg.norm(q)
-        kf.q, kf.w = tuple(q), tuple(rng.normal(0.0, 2.0, 3))
-        kf.v = tuple(rng.normal(0.0, 1.0, 3))
-        start = (kf.p, kf.v, kf.q, kf.w)
+        p, v, qq, w = kf.p, kf.v, kf.q, kf.w
         f1, f2, dt = rng.uniform(0.0, 20.0), rng.uniform(0.0, 20.0), rng.uniform(1e-3, 0.05)
         est.set_thrust(0.0, f1)
         est.set_thrust(dt / 3, f2)
         est._predict_to(dt)
-        F, Q = textbook_F_Q(params, q, np.array(start[3]), (f1 + 2 * f2) / 3, dt)
+        F, Q = textbook_F_Q(params, q, np.array(w), (f1 + 2 * f2) / 3, dt)
         assert close(kf.F, F) and close(kf.Q, Q)
-        assert not close(kf.F, textbook_F_Q(params, q, np.array(start[3]), f1, dt)[0])
-        assert not close(kf.F, textbook_F_Q(params, q, np.array(start[3]), f2, dt)[0])
-        p, v, qq, w = start
+        assert not close(kf.F, textbook_F_Q(params, q, np.array(w), f1, dt)[0])
+        assert not close(kf.F, textbook_F_Q(params, q, np.array(w), f2, dt)[0])
         p, v, qq = est._step(p, v, qq, w, f1, dt / 3)
         p, v, qq = est._step(p, v, qq, w, f2, dt - dt / 3)
         assert (kf.p, kf.v, kf.q) == (p, v, qq)
