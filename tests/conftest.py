@@ -11,30 +11,32 @@ from pathlib import Path
 
 import pytest
 
-# Real-time flights (a service and a plant process, about half a core together, plus the
-# test) run in two serial lanes, each on a worker of its own (gw0, gw1); the lockstep and
-# unit tests go to the workers once their lane is done (pyproject: -n 2 --dist
-# loadgroup, the scheduler below). A third worker running them beside the lanes was
-# about two minutes faster on a 2-core machine (409 against 544 s), but starved the
-# flights (their loops at 200-226 Hz instead of about 300, tick jitter p99 3-4.5 ms,
-# coasting holds).
-# The lockstep tests run at nice 10, so that on a busy machine the flights' processes get
-# the CPU first. A worker nices itself before its first lockstep test, which on a
-# flight worker comes after its lane (lanes are handed out first). Where the kernel
-# shares the CPU by session (autogroup), each flight process, started in a session of
-# its own, is a group of its own, and the niceness orders only the workers' own group.
-# The lanes hold about equal flight time. Flights shared by several tests
-# (module-scoped fixtures in test_faults.py and test_bringup.py) rely on a module's
-# tests running together, which a lane (one work unit) keeps.
-FLIGHT_LANES = {
-    "test_faults.py": "flights-a", "test_plant_mavlink.py": "flights-a",
-    "test_landing_flights.py": "flights-a",
+# Real-time tests run in serial lanes, one worker each (pyproject: -n 3 --dist
+# loadgroup, the scheduler below): two lanes of flights (a service and a plant process,
+# about half a core together, plus the test) holding about equal flight time, and one of
+# the short real-time tests (a plant in a thread, a zenoh session, a subprocess on a
+# clock). The lockstep and unit tests go to the workers once their lane is done.
+# They run below every real-time test's processes: a worker yields the machine (nice 19,
+# a scheduling group of its own) before its first lockstep test, which comes after its
+# lane (lanes are handed out first), and the processes its tests start inherit it.
+# Where the kernel shares the CPU by session (autogroup), each flight process, started
+# in a session of its own, is a group of its own, and a nice orders only the processes of
+# one group: a worker's nice alone, in the group of the shell that started the suite,
+# left the flights starved beside a third worker (loops at 200-226 Hz instead of about
+# 300, tick jitter p99 3-4.5 ms, coasting holds). Flights shared by several tests
+# (module-scoped fixtures in test_faults.py and test_bringup.py) rely on a module's tests
+# running together, which a lane (one work unit) keeps.
+REALTIME_LANES = {
+    "test_faults.py": "flights-a", "test_landing_flights.py": "flights-a",
     "test_fleet.py": "flights-b", "test_e2e.py": "flights-b", "test_faults_zenoh.py": "flights-b",
     "test_soak.py": "flights-b", "test_security.py": "flights-b", "test_bringup.py": "flights-b",
-    "test_service_notify.py": "flights-b",
+    "test_service_notify.py": "flights-b", "test_plant_mavlink.py": "flights-b",
+    **dict.fromkeys(("test_bridge.py", "test_flightlog.py", "test_link.py", "test_mocap.py",
+                     "test_plant_cli.py", "test_plant_mavsdk.py", "test_plant_natnet.py",
+                     "test_zenoh_pose.py", "test_ground_cli.py"), "realtime"),
 }
-LANES = sorted(set(FLIGHT_LANES.values()))
-LOCKSTEP_NICE = 10
+LANES = sorted(set(REALTIME_LANES.values()))
+LOCKSTEP_NICE = 19
 # A fleet flight (a router, a plant stepping three vehicles, three services: about 1.1
 # cores) overcommits a 2-core machine beside the other lane's flight and the lockstep
 # work, and its services starve (measured on an idle run: tick jitter p99 41 ms, 93 of
@@ -48,10 +50,22 @@ def _worker_index(workerid: str) -> int:
     return int(workerid.removeprefix("gw"))
 
 
+def _yield_the_machine() -> None:
+    """Put this worker (and what it starts) below every flight's process: nice
+    LOCKSTEP_NICE, and where the kernel shares the CPU by session (autogroup) a session
+    of its own whose group is niced as well; else its nice would order it only within
+    the group it shares with the shell that started the suite."""
+    os.nice(LOCKSTEP_NICE - os.nice(0))
+    with contextlib.suppress(OSError):
+        os.setsid()
+        with open("/proc/self/autogroup", "w") as group:
+            group.write(str(LOCKSTEP_NICE))
+
+
 def pytest_runtest_setup(item):
-    if (item.path.name not in FLIGHT_LANES and hasattr(item.config, "workerinput")
+    if (item.path.name not in REALTIME_LANES and hasattr(item.config, "workerinput")
             and os.nice(0) < LOCKSTEP_NICE):
-        os.nice(LOCKSTEP_NICE)  # inherited by the processes its tests start
+        _yield_the_machine()  # inherited by the processes its tests start
 
 
 def pytest_configure(config):
@@ -86,16 +100,16 @@ def pytest_runtest_protocol(item, nextitem):
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_xdist_make_scheduler(config, log):
-    """--dist loadgroup, with the flight lanes handed to gw0 and gw1 first and never to
+    """--dist loadgroup, with the lanes handed to gw0, gw1 and gw2 first and never to
     the other workers while those live."""
     from xdist.scheduler import LoadGroupScheduling
 
     class LaneScheduling(LoadGroupScheduling):
         def _assign_work_unit(self, node) -> None:
-            flights = _worker_index(node.workerinput["workerid"]) < len(LANES)
-            # Flight workers take a lane first; the others anything but a lane, unless
-            # only lanes are left (never while both flight workers live).
-            pick = next((scope for scope in self.workqueue if (scope in LANES) == flights),
+            laned = _worker_index(node.workerinput["workerid"]) < len(LANES)
+            # Lane workers take a lane first; the others anything but a lane, unless
+            # only lanes are left (never while the lane workers live).
+            pick = next((scope for scope in self.workqueue if (scope in LANES) == laned),
                         None)
             if pick is not None:
                 self.workqueue.move_to_end(pick, last=False)
@@ -104,10 +118,19 @@ def pytest_xdist_make_scheduler(config, log):
     return LaneScheduling(config, log)
 
 
+# The lockstep modules with the longest single tests, queued first so that no worker is
+# left running one alone at the end: in collection order, the 57 s reproduce test began
+# as the lanes ended and ran 30 s past every other test (idle run, 3 workers).
+LONG_FIRST = ("test_reproduce.py", "test_robustness.py", "test_thrust_curve.py",
+              "test_wind.py", "test_companion_lockstep.py", "test_fuzz.py")
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: else as collected
     for item in items:
-        lane = FLIGHT_LANES.get(item.path.name)
+        lane = REALTIME_LANES.get(item.path.name)
         if lane is not None:
             item.add_marker(pytest.mark.xdist_group(lane))
 
