@@ -118,8 +118,9 @@ class Plant:
                 # Starved of CPU: drop the backlog instead of stepping ever further behind.
                 self.overruns += 1
                 if self.overruns == 1 or self.overruns % 50 == 0:
-                    log.warning("plant cannot keep up with %gx real time (%d overruns); "
-                                "dropping %.2f s", cfg.speedup, self.overruns, n * dt)
+                    log.warning("plant cannot keep up with %gx real time (%d overruns): %.2f s "
+                                "behind, %.2f s dropped", cfg.speedup, self.overruns, n * dt,
+                                n * dt - MAX_CATCH_UP)
                 n = int(MAX_CATCH_UP / dt)
                 steps_done += int((target - sim0) / dt) - steps_done - n
             for _ in range(n):

@@ -11,38 +11,46 @@ from pathlib import Path
 
 import pytest
 
-# Real-time tests run in serial lanes, one worker each (pyproject: -n 3 --dist
-# loadgroup, the scheduler below): two lanes of flights (a service and a plant process,
-# about half a core together, plus the test) holding about equal flight time, and one of
-# the short real-time tests (a plant in a thread, a zenoh session, a subprocess on a
-# clock). The lockstep and unit tests go to the workers once their lane is done.
-# They run below every real-time test's processes: a worker yields the machine (nice 19,
-# a scheduling group of its own) before its first lockstep test, which comes after its
-# lane (lanes are handed out first), and the processes its tests start inherit it.
-# Where the kernel shares the CPU by session (autogroup), each flight process, started
-# in a session of its own, is a group of its own, and a nice orders only the processes of
-# one group: a worker's nice alone, in the group of the shell that started the suite,
-# left the flights starved beside a third worker (loops at 200-226 Hz instead of about
-# 300, tick jitter p99 3-4.5 ms, coasting holds). Flights shared by several tests
-# (module-scoped fixtures in test_faults.py and test_bringup.py) rely on a module's tests
-# running together, which a lane (one work unit) keeps.
+# Real-time tests run in serial lanes (pyproject: -n 2 --dist loadgroup, the scheduler
+# below): two lanes of flights, each on a worker of its own (gw0, gw1), and a lane of the
+# short real-time tests (a plant in a thread, a zenoh session, a subprocess on a clock)
+# that gw0 takes after its flights. The lanes hold about equal time (the fleet flights,
+# alone on the machine, counted on both). The lockstep and unit tests go to each worker
+# once its lanes are done, below every real-time test's processes: a worker yields the
+# machine (nice 19, in a session whose scheduling group is niced as well) before its
+# first lockstep test, and the processes its tests start inherit it. Where the kernel
+# shares the CPU by session (autogroup), each flight process, started in a session of
+# its own, is a group of its own, and a nice orders only the processes of one group.
+# A flight (a service and a plant process) takes about 0.7 of a core (measured in the
+# demo: companion 40 %, plant 32 %), so two at once are as much as a 2-core machine
+# with one core kept busy carries. A third worker running the lockstep tests beside
+# them, even so yielded, was 1 min 30 s to 2 min faster on an idle machine (pytest 444
+# and 462 s against 520-567 s) but starved them on busy runs: 3 (two of them test
+# defects since fixed), 9 and 6 failed in three runs, the others each a flight's mocap
+# coasting or a plant 0.25-1.5 s behind real time.
+# Flights shared by several tests (module-scoped fixtures in test_faults.py and
+# test_bringup.py) rely on a module's tests running together, which a lane (one work
+# unit) keeps.
+FLIGHT_LANES = ("flights-a", "flights-b")
 REALTIME_LANES = {
-    "test_faults.py": "flights-a", "test_landing_flights.py": "flights-a",
-    "test_fleet.py": "flights-b", "test_e2e.py": "flights-b", "test_faults_zenoh.py": "flights-b",
-    "test_soak.py": "flights-b", "test_security.py": "flights-b", "test_bringup.py": "flights-b",
-    "test_service_notify.py": "flights-b", "test_plant_mavlink.py": "flights-b",
+    **dict.fromkeys(("test_faults.py", "test_plant_mavlink.py", "test_security.py",
+                     "test_service_notify.py"), "flights-a"),
+    **dict.fromkeys(("test_bringup.py", "test_e2e.py", "test_faults_zenoh.py", "test_fleet.py",
+                     "test_soak.py", "test_landing_flights.py"), "flights-b"),
     **dict.fromkeys(("test_bridge.py", "test_flightlog.py", "test_link.py", "test_mocap.py",
                      "test_plant_cli.py", "test_plant_mavsdk.py", "test_plant_natnet.py",
                      "test_zenoh_pose.py", "test_ground_cli.py"), "realtime"),
 }
-LANES = sorted(set(REALTIME_LANES.values()))
+LANES = (*FLIGHT_LANES, "realtime")  # in the order the lane workers take them
 LOCKSTEP_NICE = 19
 # A fleet flight (a router, a plant stepping three vehicles, three services: about 1.1
 # cores) overcommits a 2-core machine beside the other lane's flight and the lockstep
 # work, and its services starve (measured on an idle run: tick jitter p99 41 ms, 93 of
-# their 100 Hz, a coasting hold at take-off). A test marked ``machine`` runs alone: it
-# holds the machine lock exclusively, every other test shares it. Taken outside
-# pytest-timeout's protocol, so waiting for the lock is not counted as the test's time.
+# their 100 Hz, a coasting hold at take-off). A test marked ``machine`` runs with no
+# other real-time test: it holds the machine lock exclusively, every other real-time
+# test shares it. The lockstep and unit tests, below them all, go on beside it. Taken
+# outside pytest-timeout's protocol, so waiting for the lock is not counted as the
+# test's time.
 MACHINE_MARK = "machine"
 
 
@@ -51,10 +59,9 @@ def _worker_index(workerid: str) -> int:
 
 
 def _yield_the_machine() -> None:
-    """Put this worker (and what it starts) below every flight's process: nice
+    """Put this worker (and what it starts) below every real-time test's processes: nice
     LOCKSTEP_NICE, and where the kernel shares the CPU by session (autogroup) a session
-    of its own whose group is niced as well; else its nice would order it only within
-    the group it shares with the shell that started the suite."""
+    of its own whose group is niced as well."""
     os.nice(LOCKSTEP_NICE - os.nice(0))
     with contextlib.suppress(OSError):
         os.setsid()
@@ -81,11 +88,14 @@ def _machine_files(config) -> tuple[Path, Path]:
 
 @pytest.hookimpl(hookwrapper=True, tryfirst=True)
 def pytest_runtest_protocol(item, nextitem):
-    """Readers pass the gate, share the lock, and leave the gate; a ``machine`` test
-    closes the gate (no new reader), then waits for the readers to end: writers are
-    not starved by a stream of short tests."""
-    gate_path, lock_path = _machine_files(item.config)
+    """Real-time tests: readers pass the gate, share the lock, and leave the gate; a
+    ``machine`` test closes the gate (no new reader), then waits for the readers to
+    end: writers are not starved by a stream of short tests."""
     exclusive = item.get_closest_marker(MACHINE_MARK) is not None
+    if not exclusive and item.path.name not in REALTIME_LANES:
+        yield
+        return
+    gate_path, lock_path = _machine_files(item.config)
     with open(gate_path, "a") as gate, open(lock_path, "a") as lock:
         fcntl.flock(gate, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
         fcntl.flock(lock, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
@@ -100,17 +110,16 @@ def pytest_runtest_protocol(item, nextitem):
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_xdist_make_scheduler(config, log):
-    """--dist loadgroup, with the lanes handed to gw0, gw1 and gw2 first and never to
-    the other workers while those live."""
+    """--dist loadgroup, with the lanes handed to gw0 (flights-a, then realtime) and gw1
+    (flights-b) first, never to other workers (with -n above 2) while those live."""
     from xdist.scheduler import LoadGroupScheduling
 
     class LaneScheduling(LoadGroupScheduling):
         def _assign_work_unit(self, node) -> None:
-            laned = _worker_index(node.workerinput["workerid"]) < len(LANES)
-            # Lane workers take a lane first; the others anything but a lane, unless
-            # only lanes are left (never while the lane workers live).
-            pick = next((scope for scope in self.workqueue if (scope in LANES) == laned),
-                        None)
+            if _worker_index(node.workerinput["workerid"]) < len(FLIGHT_LANES):
+                pick = next((lane for lane in LANES if lane in self.workqueue), None)
+            else:  # anything but a lane, unless only lanes are left (never while gw0 lives)
+                pick = next((scope for scope in self.workqueue if scope not in LANES), None)
             if pick is not None:
                 self.workqueue.move_to_end(pick, last=False)
             super()._assign_work_unit(node)

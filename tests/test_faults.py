@@ -467,7 +467,10 @@ def test_wrong_rigid_body_id_never_arms(tmp_path):
     assert not truth.armed.any() and truth.landed.all()
     assert set(rec.mode) <= {"connecting", "preflight"}
     stop = [e for e in rec.events if e.kind == "stop" and "mocap" in e.fields][-1]
-    assert stop.fields["mocap"]["missing_body"] > 500  # every frame, at 120 Hz
+    mocap = stop.fields["mocap"]
+    # Every frame lacked the body; and the stream flowed (at least a second of its 120 Hz
+    # over the 8 s: a count over the flight's time would read a busy machine's delays).
+    assert mocap["frames"] >= 120 and mocap["missing_body"] == mocap["frames"], mocap
     assert stop.fields["poses"]["fused"] == 0
 
 

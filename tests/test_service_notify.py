@@ -37,10 +37,12 @@ def test_companion_speaks_sd_notify_and_stops_orderly_on_sigterm(tmp_path):
     plant = subprocess.Popen([sys.executable, "-m", "sitl_plant", "--mavlink",
                               f"udp://127.0.0.1:{ports['mavlink']}?local={ports['local']}",
                               "--natnet", f"127.0.0.1:{ports['natnet']}:{ports['data']}"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                             start_new_session=True)  # a group of its own, as a vehicle is
     comp = subprocess.Popen([sys.executable, "-m", "companion", "companion", "--config",
                              str(tmp_path / "uav1.toml")], env=env, stdout=subprocess.DEVNULL,
-                            stderr=open(tmp_path / "companion.log", "w"))
+                            stderr=open(tmp_path / "companion.log", "w"),
+                            start_new_session=True)  # a group of its own, as under systemd
     messages: list[tuple[float, str]] = []
     try:
         t0 = time.monotonic()
@@ -55,6 +57,7 @@ def test_companion_speaks_sd_notify_and_stops_orderly_on_sigterm(tmp_path):
             if t_follow is not None and sent_term is None and time.monotonic() > t_follow + 2.0:
                 comp.send_signal(signal.SIGTERM)
                 sent_term = time.monotonic()
+        assert sent_term is not None, (tmp_path / "companion.log").read_text()[-2000:]
         assert comp.wait(30) == 0, (tmp_path / "companion.log").read_text()[-2000:]
     finally:
         for p in (comp, plant):
