@@ -12,9 +12,9 @@ from pathlib import Path
 import pytest
 
 # Real-time tests run in serial lanes (pyproject: -n 2 --dist loadgroup, the scheduler
-# below): two lanes of flights, each on a worker of its own (gw0, gw1), and a lane of the
-# short real-time tests (a plant in a thread, a zenoh session, a subprocess on a clock)
-# that gw0 takes after its flights. The lanes hold about equal time (the fleet flights,
+# below): two lanes of flights, each on a worker of its own, and a lane of the short
+# real-time tests (a plant in a thread, a zenoh session, a subprocess on a clock) that
+# the worker flying flights-a takes after them. The lanes hold about equal time (the fleet flights,
 # alone on the machine, counted on both). The lockstep and unit tests go to each worker
 # once its lanes are done, below every real-time test's processes: a worker yields the
 # machine (nice 19, in a session whose scheduling group is niced as well) before its
@@ -110,15 +110,16 @@ def pytest_runtest_protocol(item, nextitem):
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_xdist_make_scheduler(config, log):
-    """--dist loadgroup, with the lanes handed to gw0 (flights-a, then realtime) and gw1
-    (flights-b) first, never to other workers (with -n above 2) while those live."""
+    """--dist loadgroup, with the lanes handed to the first two workers first (one takes
+    flights-a, then realtime; the other flights-b), never to other workers (with -n
+    above 2) while those live."""
     from xdist.scheduler import LoadGroupScheduling
 
     class LaneScheduling(LoadGroupScheduling):
         def _assign_work_unit(self, node) -> None:
             if _worker_index(node.workerinput["workerid"]) < len(FLIGHT_LANES):
                 pick = next((lane for lane in LANES if lane in self.workqueue), None)
-            else:  # anything but a lane, unless only lanes are left (never while gw0 lives)
+            else:  # anything but a lane, unless only lanes are left (never while those live)
                 pick = next((scope for scope in self.workqueue if scope not in LANES), None)
             if pick is not None:
                 self.workqueue.move_to_end(pick, last=False)
