@@ -359,9 +359,11 @@ def test_mavlink_link_cuts_short_is_ridden_out_long_yields_to_the_autopilot(rela
 
 @pytest.mark.timeout(240)
 def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(relayed):
-    """While the vehicle follows the limit cycle, hostile frames on the NatNet group
-    (:func:`_hostile_mocap`): the flight goes on in the field, no failsafe, each kind
-    counted."""
+    """While the vehicle follows the limit cycle, a second sender floods the NatNet group
+    (:func:`_hostile_mocap`): its frames, every kind, are ignored as not the stream's
+    (whatever their frame numbers, timestamps and poses, they never reach the estimator:
+    the estimator's own gates are the unit tests' of test_estimator); the flight goes on
+    in the field, no failsafe, no re-initialisation, tracking held on the truth."""
     from fields.paper import radial_error
 
     m = relayed.of("hostile mocap")
@@ -373,11 +375,13 @@ def test_hostile_mocap_frames_in_flight_are_rejected_and_counted(relayed):
     counts = [e.fields for e in rec.events if e.kind == "stop" and "poses" in e.fields][-1]
     poses, mocap = counts["poses"], counts["mocap"]
     print("sent", sent, "estimator", poses, "receiver", {k: v for k, v in mocap.items() if v})
-    assert poses["invalid"] >= 0.8 * (sent["nan"] + sent["denormalised"])
-    assert poses["outlier"] >= 1
-    assert mocap["missing_body"] >= 0.8 * sent["wrong_id"]
-    # The jumps were rejected as glitches: the filter was not re-initialised on them (the
-    # long link cut later may: the estimate runs on without the autopilot's attitude).
+    # Each hostile frame counted as foreign (0.8: a datagram may be lost in a full socket
+    # buffer on a busy machine), none fused, none taken for a frame without our body.
+    assert mocap["foreign_source"] >= 0.8 * sum(sent.values()), (mocap, sent)
+    assert mocap["foreign_source"] <= sum(sent.values())
+    assert mocap["missing_body"] == 0 and poses["invalid"] == 0, (mocap, poses)
+    # The filter was not re-initialised on them (the long link cut later may: the
+    # estimate runs on without the autopilot's attitude).
     resets = [e.t for e in rec.events if e.kind == "estimator" and e.t <= t1 + 1.0]
     assert not resets, resets
     # Tracking on the truth through the flood (clock aligned on the take-off).

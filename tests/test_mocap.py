@@ -23,7 +23,7 @@ from companion.adapters.natnet import (NAT_FRAMEOFDATA, NAT_SERVERINFO, MocapFra
 from conftest import free_udp_port, plant_in_thread
 from fields.rotation import euler_to_quat, matrix_to_quat, quat_normalize, quat_to_matrix
 from sitl_plant.natnet import (MocapFrame as PlantFrame, NatNetConfig, RigidBodySample,
-                               encode_frame, encode_modeldef, encode_server_info)
+                               encode_frame, encode_modeldef, encode_server_info, ned_to_motive)
 from sitl_plant.runner import PlantConfig
 
 # The independent parser.
@@ -163,6 +163,64 @@ def test_hostile_datagrams_are_counted_and_the_stream_goes_on():
     assert c.malformed + c.other == len(junk) and c.malformed >= 8
     assert c.callback_errors == 1
     assert len(received) > n_before + 20  # poses keep coming after the garbage
+
+
+def test_a_second_sender_is_ignored_while_the_stream_flows_and_taken_after_its_silence():
+    """Well-formed frames of our rigid body from a second address (a spoofer at five
+    times the frame rate, frame numbers far ahead, an absurd clock, a fixed point) are
+    counted and ignored while the plant streams; during the plant's 1.2 s outage the
+    second sender's frames are taken once the stream has been silent SOURCE_SILENCE s,
+    and the plant's again only once the second sender has been as long silent."""
+    from companion.adapters.natnet import SOURCE_SILENCE
+
+    spoof_at = (2.0, -1.0, -1.5)  # NED, m: far from the landed plant vehicle at the origin
+    mp, mq = ned_to_motive(spoof_at, (1.0, 0.0, 0.0, 0.0))
+    poses: list = []
+
+    def source(p):
+        return "spoof" if np.allclose(p.position, spoof_at, atol=1e-3) else "plant"
+
+    with plant_in_thread(_plant((4, 1), vehicles=1, outages=((1.5, 1.2),))) as plant:
+        host, port = plant.natnet.command_address
+
+        async def main():
+            r = NatNetReceiver(MocapConfig(server=host, command_port=port), poses.append)
+            await r.start()
+            assert await r.wait_connected(5.0)
+            while len(poses) < 20:  # the plant's stream first
+                await asyncio.sleep(0.01)
+            sent, k = 0, 0
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                deadline = time.monotonic() + 8.0
+                # Until 20 of its poses were taken (the outage), then silent.
+                while sum(source(p) == "spoof" for p in poses[-40:]) < 20:
+                    assert time.monotonic() < deadline, "the second sender was never taken"
+                    k += 1
+                    frame = PlantFrame(10 ** 7 + k, 1e9, 1e9, (RigidBodySample(1, mp, mq, 0.0, True),))
+                    s.sendto(encode_frame(frame, (4, 1)), r.local_address)
+                    sent += 1
+                    await asyncio.sleep(1 / 600)
+            while source(poses[-1]) != "plant":  # the plant's stream back, taken again
+                assert time.monotonic() < deadline + 5.0, "the plant's stream was never taken back"
+                await asyncio.sleep(0.05)
+            await asyncio.sleep(0.2)
+            await r.close()
+            return r, sent
+        rx, sent = asyncio.run(main())
+    runs = []  # (source, first arrival, last arrival) of each run of poses
+    for p in poses:
+        if runs and runs[-1][0] == source(p):
+            runs[-1][2] = p.t_arrival
+        else:
+            runs.append([source(p), p.t_arrival, p.t_arrival])
+    print("runs", [(s, round(b - a, 3)) for s, a, b in runs], "ignored", rx.counters.foreign_source,
+          "of", sent, "sent")
+    assert [r[0] for r in runs] == ["plant", "spoof", "plant"], runs
+    for before, after in zip(runs, runs[1:]):  # each source taken only after the other's silence
+        assert after[1] - before[2] >= SOURCE_SILENCE, runs
+    # Ignored: everything it sent before the take-over (at 600 Hz through 1.5 s of plant
+    # time, at least a few hundred), and the plant's frames until it fell silent.
+    assert rx.counters.foreign_source > 200 and rx.counters.malformed == 0
 
 
 def test_receiver_without_server_waits_and_closes_cleanly():

@@ -51,6 +51,11 @@ NAT_MESSAGESTRING, NAT_DISCONNECT, NAT_KEEPALIVE, NAT_UNRECOGNIZED_REQUEST = 8, 
 
 KEEPALIVE_INTERVAL = 1.0  # s; Motive drops a silent unicast client after some seconds
 RECONNECT_AFTER = 2.0     # s without any packet: ask for NAT_SERVERINFO again (server restart)
+# s the stream's source must be silent before frames from another address are taken: a
+# Motive restart (a new socket) takes seconds; a second sender on the group (another
+# Motive, a misconfigured or hostile host) is ignored while the stream flows, however
+# fast it sends and whatever frame numbers and timestamps it claims.
+SOURCE_SILENCE = 0.5
 MAX_PACKET = 65507        # largest UDP payload
 
 
@@ -385,6 +390,7 @@ class NatNetCounters:
     malformed: int = 0         # packets that did not parse
     not_tracked: int = 0       # our body present, tracking-valid flag clear
     missing_body: int = 0      # frames without our rigid body
+    foreign_source: int = 0    # frames from an address other than the stream's, ignored
     before_version: int = 0    # frames dropped before NAT_SERVERINFO told the version
     other: int = 0             # other message types (responses, messages, unknown)
     callback_errors: int = 0   # on_pose raised (logged, never fatal)
@@ -407,16 +413,16 @@ class _Protocol(asyncio.DatagramProtocol):
 
     def datagram_received(self, data: bytes, addr) -> None:
         on_packet = self.receiver._on_packet
-        on_packet(data)
-        recv = self.sock.recv
+        on_packet(data, addr)
+        recv = self.sock.recvfrom
         for _ in range(self.DRAIN):
             try:
-                data = recv(65536)
+                data, addr = recv(65536)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:  # a pending socket error: left for the transport's own read
                 return
-            on_packet(data)
+            on_packet(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable when the server is not up yet: keep trying.
@@ -460,7 +466,10 @@ class NatNetReceiver:
     (:class:`FrameClock`) - cfg.latency on ``clock`` (the companion's monotonic clock),
     seq = frame number, and the frame's own
     tracking flag and mean error (an untracked pose is passed on flagged; the estimator
-    decides). Malformed packets are counted and logged, never fatal."""
+    decides). Frames are taken from one source address, the first whose frames carry
+    the rigid body, until it has been silent SOURCE_SILENCE s; frames from any other
+    are counted (``foreign_source``) and ignored. Malformed packets are counted and
+    logged, never fatal."""
 
     def __init__(self, cfg: MocapConfig, on_pose: Callable[[MocapPose], None], *,
                  clock: Callable[[], float] = time.monotonic) -> None:
@@ -478,6 +487,8 @@ class NatNetReceiver:
         self._last_packet = -math.inf
         self._warned_missing = False
         self._clock_map = FrameClock()
+        self._source: tuple | None = None  # (host, port) the stream's frames come from
+        self._source_t = -math.inf  # when its last frame arrived
 
     @property
     def version(self) -> tuple[int, int] | None:
@@ -559,7 +570,7 @@ class NatNetReceiver:
             self.counters.send_errors += 1
 
     # ---- packets ------------------------------------------------------------------------
-    def _on_packet(self, data: bytes) -> None:
+    def _on_packet(self, data: bytes, source: tuple = ("", 0)) -> None:
         t_arrival = self.clock()
         c = self.counters
         c.packets += 1
@@ -567,7 +578,7 @@ class NatNetReceiver:
         try:
             mid = _H.unpack_from(data)[0] if len(data) >= 4 else None
             if mid == NAT_FRAMEOFDATA:
-                self._on_frame(data, t_arrival)
+                self._on_frame(data, t_arrival, source)
             elif mid == NAT_SERVERINFO:
                 self._on_server_info(parse_server_info(data))
             elif mid == NAT_MODELDEF and self.version is not None:
@@ -602,13 +613,19 @@ class NatNetReceiver:
         if first:
             self._send(_packet(NAT_REQUEST_MODELDEF))
 
-    def _on_frame(self, data: bytes, t_arrival: float) -> None:
+    def _on_frame(self, data: bytes, t_arrival: float, source: tuple) -> None:
         c = self.counters
         if self.version is None:
             c.before_version += 1
             return
         frame = parse_frame(data, self.version)
         c.frames += 1
+        if source != self._source and t_arrival - self._source_t < SOURCE_SILENCE:
+            c.foreign_source += 1
+            if c.foreign_source == 1 or c.foreign_source % 1000 == 0:
+                log.warning("NatNet frames from %s:%d ignored: the stream comes from %s:%d "
+                            "(%d ignored so far)", *source[:2], *self._source[:2], c.foreign_source)
+            return
         body = frame.body(self.cfg.rigid_body)
         if body is None:
             c.missing_body += 1
@@ -617,6 +634,12 @@ class NatNetReceiver:
                 log.warning("NatNet frame %d has no rigid body %d (has %s)", frame.frame_number,
                             self.cfg.rigid_body, [b.id for b in frame.rigid_bodies])
             return
+        if source != self._source:
+            if self._source is not None:
+                log.warning("NatNet stream now from %s:%d (%s:%d silent %.2f s)", *source[:2],
+                            *self._source[:2], t_arrival - self._source_t)
+            self._source = source
+        self._source_t = t_arrival
         if not body.tracking_valid:
             c.not_tracked += 1
         p, q = to_ned(body.position, body.q_xyzw, self.cfg.axes)
