@@ -33,15 +33,18 @@ import pytest
 # unit) keeps.
 FLIGHT_LANES = ("flights-a", "flights-b")
 REALTIME_LANES = {
-    **dict.fromkeys(("test_faults.py", "test_plant_mavlink.py", "test_security.py",
-                     "test_service_notify.py"), "flights-a"),
+    **dict.fromkeys(("test_faults.py", "test_plant_mavlink.py", "test_security.py"), "flights-a"),
     **dict.fromkeys(("test_bringup.py", "test_e2e.py", "test_faults_zenoh.py", "test_fleet.py",
-                     "test_soak.py", "test_landing_flights.py"), "flights-b"),
+                     "test_landing_flights.py", "test_service_notify.py", "test_soak.py"),
+                    "flights-b"),
     **dict.fromkeys(("test_bridge.py", "test_flightlog.py", "test_link.py", "test_mocap.py",
                      "test_plant_cli.py", "test_plant_mavsdk.py", "test_plant_natnet.py",
                      "test_zenoh_pose.py", "test_ground_cli.py"), "realtime"),
 }
 LANES = (*FLIGHT_LANES, "realtime")  # in the order the lane workers take them
+# A test in a lane's file that starts nothing on a clock (a lockstep flight, a parser or
+# config property) is marked so: it goes with the lockstep and unit tests, not the lane.
+LOCKSTEP_MARK = "lockstep"
 LOCKSTEP_NICE = 19
 # A fleet flight (a router, a plant stepping three vehicles, three services: about 1.1
 # cores) overcommits a 2-core machine beside the other lane's flight and the lockstep
@@ -52,6 +55,13 @@ LOCKSTEP_NICE = 19
 # outside pytest-timeout's protocol, so waiting for the lock is not counted as the
 # test's time.
 MACHINE_MARK = "machine"
+
+
+def _lane(item) -> str | None:
+    """The real-time lane of a test, or None for a lockstep or unit test."""
+    if item.get_closest_marker(LOCKSTEP_MARK) is not None:
+        return None
+    return REALTIME_LANES.get(item.path.name)
 
 
 def _worker_index(workerid: str) -> int:
@@ -70,13 +80,15 @@ def _yield_the_machine() -> None:
 
 
 def pytest_runtest_setup(item):
-    if (item.path.name not in REALTIME_LANES and hasattr(item.config, "workerinput")
+    if (_lane(item) is None and hasattr(item.config, "workerinput")
             and os.nice(0) < LOCKSTEP_NICE):
         _yield_the_machine()  # inherited by the processes its tests start
 
 
 def pytest_configure(config):
     config.addinivalue_line("markers", f"{MACHINE_MARK}: runs with no other test beside it")
+    config.addinivalue_line("markers", f"{LOCKSTEP_MARK}: starts nothing on a clock (not in "
+                            "its file's real-time lane)")
 
 
 def _machine_files(config) -> tuple[Path, Path]:
@@ -92,7 +104,7 @@ def pytest_runtest_protocol(item, nextitem):
     ``machine`` test closes the gate (no new reader), then waits for the readers to
     end: writers are not starved by a stream of short tests."""
     exclusive = item.get_closest_marker(MACHINE_MARK) is not None
-    if not exclusive and item.path.name not in REALTIME_LANES:
+    if not exclusive and _lane(item) is None:
         yield
         return
     gate_path, lock_path = _machine_files(item.config)
@@ -135,12 +147,18 @@ LONG_FIRST = ("test_reproduce.py", "test_robustness.py", "test_thrust_curve.py",
               "test_wind.py", "test_companion_lockstep.py", "test_fuzz.py")
 
 
+# The ``machine`` tests (the fleet flights, alone on the machine: 59 s) go last in their
+# lane, once the other lane's real-time tests are done, so that its worker runs lockstep
+# tests meanwhile (yielded) instead of waiting for the lock: in the middle of flights-b
+# they left the worker of flights-a idle for 58 s (idle run, 217fd62).
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONG_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: else as collected
+    # stable: else as collected
+    items.sort(key=lambda item: (rank.get(item.path.name, len(rank)),
+                                 item.get_closest_marker(MACHINE_MARK) is not None))
     for item in items:
-        lane = REALTIME_LANES.get(item.path.name)
+        lane = _lane(item)
         if lane is not None:
             item.add_marker(pytest.mark.xdist_group(lane))
 

@@ -108,6 +108,7 @@ _sections = st.sampled_from([f for f in Config.__dataclass_fields__] + ["bogus"]
 @given(st.dictionaries(_sections, st.dictionaries(st.text(max_size=16) | st.sampled_from(
     ["rate_hz", "kx", "mass", "url", "geofence_min", "spec", "lead", "coast_after",
      "state_hz", "level"]), _values, max_size=4), max_size=4))
+@pytest.mark.lockstep
 def test_any_config_input_is_accepted_or_refused_with_the_key_named(data):
     try:
         cfg = config_from_dict(data)

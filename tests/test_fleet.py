@@ -68,6 +68,7 @@ def _lockstep_crossing(radius: float) -> float:
     return closest
 
 
+@pytest.mark.lockstep
 def test_lockstep_crossing_keeps_the_separation_only_with_neighbour_terms():
     without, with_terms = _lockstep_crossing(0.0), _lockstep_crossing(RADIUS)
     print(f"closest approach: {without:.3f} m without neighbour terms, {with_terms:.3f} m with")

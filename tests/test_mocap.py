@@ -298,6 +298,7 @@ frames = st.builds(lambda n, t, bodies: PlantFrame(n, t, t + 0.005, tuple(bodies
 versions = st.sampled_from([(3, 0), (3, 1), (4, 0), (4, 1)])
 
 
+@pytest.mark.lockstep
 @settings(max_examples=300, deadline=None)
 @given(frames, versions)
 def test_parser_agrees_with_the_independent_parser(frame, version):
@@ -310,6 +311,7 @@ def _fix_header(payload: bytes) -> bytes:
     return struct.pack("<hH", NAT_FRAMEOFDATA, len(payload)) + payload
 
 
+@pytest.mark.lockstep
 @settings(max_examples=300, deadline=None)
 @given(frames, versions, st.data())
 def test_truncated_frames_raise_natnet_error(frame, version, data):
@@ -328,6 +330,7 @@ def test_truncated_frames_raise_natnet_error(frame, version, data):
             parse_frame(_fix_header(payload[:cut]), version)
 
 
+@pytest.mark.lockstep
 @settings(max_examples=400, deadline=None)
 @given(st.binary(max_size=400), versions)
 def test_random_bytes_parse_or_raise_natnet_error(blob, version):
@@ -343,6 +346,7 @@ def test_random_bytes_parse_or_raise_natnet_error(blob, version):
                 pass
 
 
+@pytest.mark.lockstep
 @settings(max_examples=200, deadline=None)
 @given(frames, versions, st.data())
 def test_corrupted_frames_parse_or_raise_natnet_error(frame, version, data):

@@ -10,6 +10,7 @@ from companion.lab.bench import measure_soak, measure_soak_realtime
 from realtime import RATE_FLOOR
 
 
+@pytest.mark.lockstep
 def test_lockstep_soak_short():
     f = measure_soak(1.0)  # two 30 s chunks of the limit cycle
     assert not f["failsafes"], f["failsafes"]
