@@ -223,6 +223,36 @@ def test_a_second_sender_is_ignored_while_the_stream_flows_and_taken_after_its_s
     assert rx.counters.foreign_source > 200 and rx.counters.malformed == 0
 
 
+def test_the_stream_keeps_its_source_while_it_sends_frames_without_our_body():
+    """Frames from the stream's address without our rigid body (Motive lost it, or
+    streams others) still say the stream is there: a second sender's frames that carry
+    the body are not taken until the stream has sent nothing for SOURCE_SILENCE s."""
+    from companion.adapters.natnet import SOURCE_SILENCE
+
+    now = [0.0]
+    poses: list = []
+    rx = NatNetReceiver(MocapConfig(), poses.append, clock=lambda: now[0])
+    rx._on_packet(encode_server_info((4, 1), 1511, False, "0.0.0.0"))
+    ours, other = ("10.0.0.1", 1511), ("10.0.0.9", 40000)
+
+    def frame(n: int, rb_id: int) -> bytes:
+        return encode_frame(PlantFrame(n, n / 120, n / 120, (RigidBodySample(rb_id, (0, 0, 0), (0, 0, 0, 1),
+                                                                            0.0, True),)), (4, 1))
+
+    for n in range(1, 241):  # 2 s at 120 Hz: 0.5 s with our body, then without it
+        now[0] = n / 120
+        rx._on_packet(frame(n, 1 if n <= 60 else 7), ours)
+        rx._on_packet(frame(10 ** 6 + n, 1), other)
+    assert len(poses) == 60 and rx.counters.foreign_source == 240
+    assert rx.counters.missing_body == 180
+    now[0] += SOURCE_SILENCE - 0.01  # still within the silence
+    rx._on_packet(frame(10 ** 6 + 241, 1), other)
+    assert len(poses) == 60
+    now[0] += 0.02  # the stream silent for longer: the other sender is taken
+    rx._on_packet(frame(10 ** 6 + 242, 1), other)
+    assert len(poses) == 61 and poses[-1].seq == 10 ** 6 + 242
+
+
 def test_receiver_without_server_waits_and_closes_cleanly():
     async def main():
         r = NatNetReceiver(MocapConfig(command_port=free_udp_port()), lambda p: None)

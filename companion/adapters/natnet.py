@@ -467,8 +467,8 @@ class NatNetReceiver:
     seq = frame number, and the frame's own
     tracking flag and mean error (an untracked pose is passed on flagged; the estimator
     decides). Frames are taken from one source address, the first whose frames carry
-    the rigid body, until it has been silent SOURCE_SILENCE s; frames from any other
-    are counted (``foreign_source``) and ignored. Malformed packets are counted and
+    the rigid body, until it has sent no frame for SOURCE_SILENCE s; frames from any
+    other are counted (``foreign_source``) and ignored. Malformed packets are counted and
     logged, never fatal."""
 
     def __init__(self, cfg: MocapConfig, on_pose: Callable[[MocapPose], None], *,
@@ -620,7 +620,9 @@ class NatNetReceiver:
             return
         frame = parse_frame(data, self.version)
         c.frames += 1
-        if source != self._source and t_arrival - self._source_t < SOURCE_SILENCE:
+        if source == self._source:
+            self._source_t = t_arrival  # the stream flows, with our body or without it
+        elif t_arrival - self._source_t < SOURCE_SILENCE:
             c.foreign_source += 1
             if c.foreign_source == 1 or c.foreign_source % 1000 == 0:
                 log.warning("NatNet frames from %s:%d ignored: the stream comes from %s:%d "
@@ -638,8 +640,7 @@ class NatNetReceiver:
             if self._source is not None:
                 log.warning("NatNet stream now from %s:%d (%s:%d silent %.2f s)", *source[:2],
                             *self._source[:2], t_arrival - self._source_t)
-            self._source = source
-        self._source_t = t_arrival
+            self._source, self._source_t = source, t_arrival
         if not body.tracking_valid:
             c.not_tracked += 1
         p, q = to_ned(body.position, body.q_xyzw, self.cfg.axes)
