@@ -40,6 +40,7 @@ import numpy as np
 from companion.flight.autopilot import Flavour, flavour
 from companion.config import Config
 from companion.flight.core import FlightCore, limits_of
+from companion.flight.guidance import FieldGuidance
 from companion.adapters.flightlog import STOPPED
 from companion.flight.supervisor import FLYING, Action
 from companion.flight.values import Health, MocapPose, Transition
@@ -351,7 +352,7 @@ class CompanionService:
         def validate(payload: bytes):  # bridge worker thread
             decision = self._cert_pool.submit(check, payload).result()
             if decision.accepted and decision.update is not None:
-                decision.update.field.evaluator(4)
+                FieldGuidance.prepare(decision.update.field)  # not on the control loop
             else:
                 loop.call_soon_threadsafe(self._rejected, decision.reason)
             return decision
@@ -608,12 +609,7 @@ class CompanionService:
             if spec == self._effective_spec:
                 return
 
-            def build():
-                f = fields.from_spec(spec)
-                f.evaluator(4)  # compile here, not on the control loop
-                return f
-
-            field_ = await asyncio.to_thread(build)
+            field_ = await asyncio.to_thread(lambda: FieldGuidance.prepare(fields.from_spec(spec)))
             self.core.set_field(field_, self.field_version, blend=NEIGHBOUR_PERIOD)
             self._effective_spec = spec
             log.info("neighbours: field re-composed with %d neighbour(s) within %.1f m",

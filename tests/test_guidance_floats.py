@@ -97,3 +97,23 @@ def test_geofence_test_is_the_zip_over_the_axes():
         assert sup.inside_fence(p) is want
         assert sup.inside_fence(tuple(p)) is want
         assert sup.inside_fence(np.array(p)) == want
+
+
+def test_a_prepared_field_builds_its_guidance_without_compiling():
+    """FieldGuidance.prepare (called where a field is built, off the control loop)
+    compiles every order the guidance evaluates: building the guidance on the loop then
+    compiles nothing (the compiled code is cached per spec)."""
+    from fields.field import _compiled
+
+    spec = {"type": "sum", "terms": [limit_cycle(1.3), {"type": "repeller", "at": [0.37, 1.91, -1.0],
+                                                        "amplitude": 1.7, "sigma": 0.55}]}
+    yaw = YawMode("fixed", 0.0)
+    fresh = from_spec(spec)
+    misses = _compiled.cache_info().misses
+    FieldGuidance(fresh, yaw, 0.8, np.diag([0.005, 0.005, 0.009]), G0)
+    assert _compiled.cache_info().misses - misses == len(FieldGuidance.ORDERS)  # unprepared: on the loop
+    spec["terms"][1]["at"] = [0.42, 1.91, -1.0]  # another spec: nothing cached for it
+    prepared = FieldGuidance.prepare(from_spec(spec))
+    misses = _compiled.cache_info().misses
+    FieldGuidance(prepared, yaw, 0.8, np.diag([0.005, 0.005, 0.009]), G0)
+    assert _compiled.cache_info().misses == misses

@@ -107,14 +107,24 @@ def blend_references(old: Reference, new: Reference, tau: float, T: float,
 class FieldGuidance:
     """Field following for one field version."""
 
+    # The flow derivative orders flown: 4 for the flatness chain; 2 for the drift's second
+    # evaluation, which needs velocity and acceleration only (the order-2 code computes
+    # them as the order-4 code does, its first two passes, at a third of the cost).
+    ORDERS = (4, 2)
+
+    @classmethod
+    def prepare(cls, field: Field) -> Field:
+        """Compile the field's code for every order flown (cached per spec), so that a
+        guidance built on the control loop compiles nothing there: 1.3 ms for order 2
+        of a fleet's field, once per re-composition. Call it where the field is built."""
+        for order in cls.ORDERS:
+            field.evaluator(order)
+        return field
+
     def __init__(self, field: Field, yaw: YawMode, mass: float, inertia, g: float,
                  virtual: bool = False, leash: float = 0.3) -> None:
         self.field = field
-        self.flow = field.evaluator(4)
-        # The drift's second evaluation needs velocity and acceleration only: the
-        # order-2 code computes them as the order-4 code does (its first two passes),
-        # at a third of the cost.
-        self._flow2 = field.evaluator(2)
+        self.flow, self._flow2 = (field.evaluator(order) for order in self.ORDERS)
         self.yaw = yaw
         self._fixed_yaw = (yaw.psi, 0.0, 0.0) if yaw.kind == "fixed" else None
         self.mass, self.inertia, self.g = mass, inertia, g
