@@ -14,8 +14,9 @@ import pytest
 # Real-time tests run in serial lanes (pyproject: -n 2 --dist loadgroup, the scheduler
 # below): two lanes of flights, each on a worker of its own, and a lane of the short
 # real-time tests (a plant in a thread, a zenoh session, a subprocess on a clock) that
-# the worker flying flights-a takes after them. The lanes hold about equal time (the fleet flights,
-# alone on the machine, counted on both). The lockstep and unit tests go to each worker
+# the worker flying flights-a takes after them. flights-a with the short lane takes about
+# as long as flights-b up to its fleet flights, which close it (pytest_collection_modifyitems).
+# The lockstep and unit tests go to each worker
 # once its lanes are done, below every real-time test's processes: a worker yields the
 # machine (nice 19, in a session whose scheduling group is niced as well) before its
 # first lockstep test, and the processes its tests start inherit it. Where the kernel
