@@ -162,6 +162,7 @@ class LoopStats:
         its threads, from its own rusage) in % of one core, the achieved rate, late
         ticks, the tick-start jitter (how late ticks started, against what was due) and
         the latency from a mocap pose's arrival to the first setpoint bytes that used it
+        (ms, p50/p99), and the wall time of each tick's work, from its start to its end
         (ms, p50/p99)."""
         ru = resource.getrusage(resource.RUSAGE_SELF)
         now = (t, ru.ru_utime + ru.ru_stime, self.ticks, self.overruns, self.poses_used)
@@ -171,11 +172,14 @@ class LoopStats:
         wall, n, m = t - last[0], now[2] - last[2], now[4] - last[4]
         jitter = [x * 1e3 for x in _newest(self.lateness, n)]
         latency = [x * 1e3 for x in _newest(self.pose_to_setpoint, m)]
+        compute = [x * 1e3 for x in _newest(self.compute, n)]
         return {"cpu_pct": round(100.0 * (now[1] - last[1]) / wall, 2),
                 "rate_hz": round(n / wall, 2), "overruns": now[3] - last[3],
                 "jitter_p50_ms": _percentile(jitter, 50), "jitter_p99_ms": _percentile(jitter, 99),
                 "latency_p50_ms": _percentile(latency, 50),
-                "latency_p99_ms": _percentile(latency, 99), "window_s": round(wall, 3)}
+                "latency_p99_ms": _percentile(latency, 99),
+                "compute_p50_ms": _percentile(compute, 50),
+                "compute_p99_ms": _percentile(compute, 99), "window_s": round(wall, 3)}
 
 
 def _wake(waiter: asyncio.Future) -> None:

@@ -419,14 +419,21 @@ def test_lossy_duplicating_reordering_link_does_not_disturb_the_flight(relayed):
     assert np.abs(rad).max() < 0.05
 
 
-def _fly(tmp_path, plant_args=(), mocap=None, seconds=20.0):
+def _fly(tmp_path, plant_args=(), mocap=None, seconds=20.0, stall=None):
     """Plant + companion processes until `seconds` of plant time (faults the plant
     schedules are in plant time; a busy machine starts the processes later); returns
-    (flight record, truth)."""
+    (flight record, truth). ``stall`` (plant s, s): the companion process stopped
+    (SIGSTOP) that long once the truth on disk (flushed once a second) reaches that
+    time."""
     with solo(tmp_path, {"mocap": mocap} if mocap else None, plant_args) as v:
         deadline = time.monotonic() + seconds + 60.0
         while _plant_time(v.truth) < seconds and time.monotonic() < deadline:
             assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
+            if stall is not None and _plant_time(v.truth) >= stall[0]:
+                v.companion.send_signal(signal.SIGSTOP)
+                time.sleep(stall[1])
+                v.companion.send_signal(signal.SIGCONT)
+                stall = None
             time.sleep(0.2)
         assert v.companion.poll() is None, (tmp_path / "companion.log").read_text()[-2000:]
     return read_flight(next(v.flights.glob("uav1-*"))), read_truth(v.truth)
@@ -444,23 +451,54 @@ def _plant_time(truth_csv) -> float:
         return 0.0
 
 
+# The companion process stopped this long (s) in the dropped-frames flight: a companion
+# computer starved of its cores (measured here: a fleet service's loop blocked 0.76 s on
+# a busy machine). Below PX4's COM_OF_LOSS_T (1 s), so that the autopilot's own
+# offboard-loss failsafe, which the plant emulates, stays out of it, by 0.3 s for the
+# machine to schedule the process again after SIGCONT.
+SERVICE_STALL = 0.7
+
+
 @pytest.mark.timeout(120)
-def test_dropped_frames_and_100ms_bursts_are_flown_through(tmp_path):
+def test_dropped_frames_100ms_bursts_and_a_stalled_service_are_flown_through(tmp_path):
     """5 % of mocap frames dropped singly plus bursts of 12 frames (100 ms) starting at
-    1 % a frame, the whole flight: the estimator coasts through each, no failsafe."""
+    1 % a frame, the whole flight, and the service process stopped SERVICE_STALL s while
+    following: the estimator coasts through each, no failsafe; after the stall the
+    frames queued in the socket (84, more than one drain reads) are fused at once, each
+    at its own time, so the first tick judges the mocap fresh and the estimate, never
+    re-initialised, follows the truth."""
     from fields.paper import radial_error
 
-    rec, truth = _fly(tmp_path, ("--mocap-dropout", "0.05", "0.01", "12"), seconds=20.0)
+    rec, truth = _fly(tmp_path, ("--mocap-dropout", "0.05", "0.01", "12"), seconds=20.0,
+                      stall=(10.0, SERVICE_STALL))
     fs = [e.text for e in rec.events if e.kind == "transition" and e.fields.get("failsafe")]
     assert not fs, fs
+    resets = [e.t for e in rec.events if e.kind == "estimator"]
+    assert not resets, resets
     follow = rec.mode == "follow"
     assert follow.sum() > 200 * 8  # >= 8 s following at 200 Hz
     assert rec.est_age[follow].max() > 0.09  # bursts did happen while following
+    # The stall: the longest gap between ticks, at least SERVICE_STALL less one period.
+    k = int(np.argmax(np.diff(rec.t)))
+    stalled = rec.t[k + 1] - rec.t[k]
+    assert stalled > SERVICE_STALL - 0.005 and rec.mode[k] == "follow", (stalled, rec.mode[k])
+    # The first tick after it fused the newest frame in the socket: its pose is younger
+    # than coast_after (0.15 s; the 65 frames of one drain would leave it 0.16 s old).
+    assert rec.est_age[k + 1] < 0.15, rec.est_age[k + 1]
+    # Over the 1 s after the stall, the estimate against the truth.
+    t0 = _clock_offset(truth, rec, 0.0)
+    after = (rec.t > rec.t[k]) & (rec.t < rec.t[k + 1] + 1.0)
+    err = np.linalg.norm(rec.est_position[after] - np.column_stack(
+        [np.interp(rec.t[after] - t0, truth.t, truth.position[:, i]) for i in range(3)]), axis=1)
+    assert err.max() < 0.02, err.max()
     late = truth.t > truth.t[-1] - 6.0
     rad = radial_error(truth.position[late])
-    print(f"longest flight-log gap {_log_gap(rec) * 1e3:.1f} ms; "
-          f"longest pose gap in follow {rec.est_age[follow].max() * 1e3:.0f} ms; radial RMS "
-          f"(last 6 s of truth) {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm")
+    print(f"longest flight-log gap before the stall {_log_gap(rec, t1=rec.t[k]) * 1e3:.1f} ms, "
+          f"after it {_log_gap(rec, rec.t[k + 1]) * 1e3:.1f} ms; "
+          f"longest pose gap in follow {rec.est_age[follow].max() * 1e3:.0f} ms; stalled "
+          f"{stalled:.3f} s: the first tick after it {rec.est_age[k + 1] * 1e3:.0f} ms after "
+          f"the newest pose, estimate error over the next 1 s max {err.max() * 1e3:.1f} mm; "
+          f"radial RMS (last 6 s of truth) {np.sqrt(np.mean(rad ** 2)) * 1e3:.1f} mm")
     assert np.sqrt(np.mean(rad ** 2)) < 0.02
 
 

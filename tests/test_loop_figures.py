@@ -1,5 +1,6 @@
 """The control loop's own figures: missed control periods (bench fleet) counted from the
-gaps between ticks, and the tick-start jitter as lateness against what was due."""
+gaps between ticks, the tick-start jitter as lateness against what was due, and each
+report's tick work taken from its own ticks only."""
 import numpy as np
 
 from companion.lab.bench import _missed_periods
@@ -25,8 +26,11 @@ def test_jitter_is_lateness_against_what_was_due():
     stats = LoopStats()
     assert stats.report(0.0) is None
     stats.lateness.extend([0.0001] * 98 + [0.002, 0.003])
+    # Tick work: the older 50 entries are before this report's window (its 100 ticks).
+    stats.compute.extend([1.0] * 50 + [0.0004] * 99 + [0.005])
     stats.ticks = 100
     r = stats.report(1.0)
     assert abs(r["jitter_p50_ms"] - 0.1) < 1e-9
     assert 1.9 < r["jitter_p99_ms"] <= 3.0
+    assert abs(r["compute_p50_ms"] - 0.4) < 1e-9 and 0.4 < r["compute_p99_ms"] <= 5.0
     assert r["rate_hz"] == 100.0

@@ -442,8 +442,9 @@ def test_axes_hand_computed_cases():
 
 
 def test_frame_clock_takes_out_delivery_delays_and_follows_clock_steps():
-    """Frames delayed by a busy host (0-40 ms, in bursts) are timed as if undelayed;
-    a Motive restart (timestamps back to 0) or a host clock step re-anchors at once."""
+    """Frames delayed by a busy host (0-40 ms, in bursts), or queued while this process
+    stalled (0.8 s, 1.5 s) are timed as if undelayed; a Motive restart (timestamps back to
+    0) or a host clock step re-anchors at once."""
     from companion.adapters.natnet import FrameClock
 
     rng = np.random.default_rng(3)
@@ -459,7 +460,76 @@ def test_frame_clock_takes_out_delivery_delays_and_follows_clock_steps():
     assert np.abs(err).max() < 1e-9
     # A frame 40 ms late is timed as undelayed (by its arrival it would be 36 ms off).
     assert fc.arrival(10.0, 10.0 + base + 0.04) == pytest.approx(10.0 + base + 0.004, abs=1e-9)
+    # This process stalled (0.8 s, and 1.5 s: past the autopilot's offboard timeout) and reads the
+    # frames queued meanwhile at once: each timed by its stamp, as if undelayed.
+    k0 = 1201
+    for stall in (0.8, 1.5):
+        n = round(stall * 120)
+        resumed = (k0 + n) / 120.0 + base + 0.004
+        err = [fc.arrival(k / 120.0, resumed + 1e-5 * (k - k0)) - (k / 120.0 + base + 0.004)
+               for k in range(k0, k0 + n)]
+        assert np.abs(err).max() < 1e-9, (stall, np.abs(err).max())
+        k0 += n  # then the stream again, on time
+        assert fc.arrival(k0 / 120.0, k0 / 120.0 + base + 0.004) == pytest.approx(
+            k0 / 120.0 + base + 0.004, abs=1e-9)
+        k0 += 1
     # Motive restarted: timestamps from 0 again, the arrival goes on.
     t = fc.arrival(0.0, 10.0 + base + 0.004)
     assert t == pytest.approx(10.0 + base + 0.004, abs=1e-9)
+    # Its host's clock stepped forward a day, and back again.
+    assert fc.arrival(86400.0 + 0.01, 10.01 + base + 0.004) == pytest.approx(10.01 + base + 0.004)
+    assert fc.arrival(0.02, 10.02 + base + 0.004) == pytest.approx(10.02 + base + 0.004)
     assert fc.arrival(math.nan, 123.0) == 123.0
+
+
+def test_frames_queued_while_the_process_stalled_are_read_at_once_and_timed_by_their_stamps():
+    """The loop blocked for 1 s (the process not scheduled) while the plant streams:
+    the frames queued meanwhile, more than one drain's DRAIN, are all handed on in the
+    first loop pass after it, each timed by its own timestamp on the stream's offset
+    (0.9 s of motion over 0.9 s, not all at the arrival), the newest within a frame of
+    its arrival; the stream goes on as before after them."""
+    from companion.adapters.natnet import _Protocol
+
+    poses: list = []  # (pose, loop pass)
+    passes = 0
+    with plant_in_thread(_plant((4, 1), vehicles=1)) as plant:
+        host, port = plant.natnet.command_address
+
+        async def main():
+            async def count_passes():
+                nonlocal passes
+                while True:
+                    passes += 1
+                    await asyncio.sleep(0)
+
+            r = NatNetReceiver(MocapConfig(server=host, command_port=port),
+                               lambda p: poses.append((p, passes)))
+            await r.start()
+            assert await r.wait_connected(5.0)
+            counter = asyncio.create_task(count_passes())
+            while len(poses) < 60:  # half a second of the stream first
+                await asyncio.sleep(0.01)
+            n_before = len(poses)
+            time.sleep(1.0)  # the loop blocked: nothing read, the plant's thread streams on
+            t_resumed = time.monotonic()
+            await asyncio.sleep(0.3)
+            counter.cancel()
+            await r.close()
+            return n_before, t_resumed
+        n_before, t_resumed = asyncio.run(main())
+    after = poses[n_before:]
+    backlog = [p for p, k in after if p.t_arrival < t_resumed + 0.005 or k == after[0][1]]
+    in_first_pass = [p for p, k in after if k == after[0][1]]
+    live = [p for p, k in after if k != after[0][1]]
+    span = backlog[-1].t - backlog[0].t
+    print(f"stalled 1.0 s: {len(backlog)} frames queued, {len(in_first_pass)} handed on in the "
+          f"first pass; their times span {span:.3f} s; newest {backlog[-1].t_arrival - backlog[-1].t:.4f} s "
+          f"before its arrival; {len(live)} live poses after")
+    assert len(backlog) > _Protocol.DRAIN + 1  # more than one drain's worth was queued
+    assert len(in_first_pass) == len(backlog)
+    # Timed by their stamps: one frame period apart (the plant's 120 Hz, within a
+    # millisecond: its frames' stamps are its clock), not the arrival's microseconds.
+    dt = np.diff([p.t for p in backlog])
+    assert np.all(np.abs(dt - 1 / 120) < 1e-3), dt
+    assert backlog[-1].t_arrival - backlog[-1].t < 2 / 120 + 0.01
+    assert len(live) > 20 and all(p.t_arrival - p.t < 0.05 for p in live)

@@ -56,6 +56,9 @@ RECONNECT_AFTER = 2.0     # s without any packet: ask for NAT_SERVERINFO again (
 # Motive, a misconfigured or hostile host) is ignored while the stream flows, however
 # fast it sends and whatever frame numbers and timestamps it claims.
 SOURCE_SILENCE = 0.5
+# s: a frame delivered this much after its undelayed arrival (FrameClock) was queued
+# while this process was not reading: a busy host delays frames by tens of ms, not 0.1 s.
+LATE = 0.1
 MAX_PACKET = 65507        # largest UDP payload
 
 
@@ -406,16 +409,24 @@ class _Protocol(asyncio.DatagramProtocol):
     newest last; drained, the next tick sees them all."""
 
     DRAIN = 64  # datagrams read per wake-up at most: a flood cannot hold the loop
+    # ... unless one of the poses read is late (NatNetReceiver.late): then up to this
+    # many, the socket's whole queue (measured: 114 of the plant's frames, 0.95 s at
+    # 120 Hz, in Linux's default 208 KiB), so that the tick after a stall (96 frames
+    # queued in 0.8 s) judges the mocap by its newest frame, not by one of the first 65
+    # (0.27 s old there: a coasting hold).
+    BACKLOG = 512
 
     def __init__(self, receiver: "NatNetReceiver", sock: socket.socket) -> None:
         self.receiver = receiver
         self.sock = sock
 
     def datagram_received(self, data: bytes, addr) -> None:
-        on_packet = self.receiver._on_packet
+        receiver = self.receiver
+        on_packet = receiver._on_packet
         on_packet(data, addr)
         recv = self.sock.recvfrom
-        for _ in range(self.DRAIN):
+        n, late = 0, receiver.late
+        while n < (self.BACKLOG if late else self.DRAIN):
             try:
                 data, addr = recv(65536)
             except (BlockingIOError, InterruptedError):
@@ -423,6 +434,8 @@ class _Protocol(asyncio.DatagramProtocol):
             except OSError:  # a pending socket error: left for the transport's own read
                 return
             on_packet(data, addr)
+            n += 1
+            late = late or receiver.late  # one late pose: the whole queue is read
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable when the server is not up yet: keep trying.
@@ -431,29 +444,44 @@ class _Protocol(asyncio.DatagramProtocol):
 
 class FrameClock:
     """When a frame's data arrived, had nothing delayed it: Motive's timestamp (s) plus
-    the smallest (arrival - timestamp) seen over the last ``window`` s, the least
-    delayed frame. A busy host delivers frames late and in bursts (measured: tens of ms
+    the smallest (arrival - timestamp) seen over the stream's last ``window`` s (by its
+    timestamps, not by arrival: the frames a stall of this process queued are timed on
+    the offset from before it, up to ``window`` s of them), the least delayed frame. A busy host delivers frames late and in bursts (measured: tens of ms
     on a loaded 2-core machine); stamped by arrival, a late pose is taken for a newer
     one, and at 1.4 m/s 20 ms is 28 mm, which the estimator's gate rejects as an
-    outlier. A step of (arrival - timestamp) beyond ``step`` s (Motive restarted, its
-    host's clock stepped, a frame with an absurd timestamp) re-anchors at once, so the
-    time falls back to the arrival."""
+    outlier.
+
+    A step of (arrival - timestamp) beyond ``step`` s re-anchors at once, so the time
+    falls back to the arrival, when Motive's clock itself stepped: its timestamp went
+    back (Motive restarted, its host's clock stepped back) or on by more than the
+    arrivals did plus ``step`` (a clock stepped forward, an absurd timestamp). Frames
+    whose stamps go on as the stream's always did are only late, however late: this
+    host did not read them for a while (a process stalled 0.8 s behind a busy core,
+    measured: 96 frames in one burst), and anchored on, every one of them was timed at
+    its arrival, the burst's 0.8 s of motion in a millisecond, and the estimator
+    re-initialised twice on the poses after it. A clock stepped back by less than the
+    gap before the frame is taken for lateness too, until the window forgets the old
+    offset."""
 
     def __init__(self, window: float = 2.0, step: float = 0.25) -> None:
         self.window, self.step = window, step
-        self._mins: deque[tuple[float, float]] = deque()  # (arrival, offset), offsets rising
+        self._mins: deque[tuple[float, float]] = deque()  # (timestamp, offset), offsets rising
+        self._last = (math.nan, math.nan)  # (timestamp, arrival) of the last frame timed
 
     def arrival(self, stamp: float, arrival: float) -> float:
         d = arrival - stamp
         if not math.isfinite(d):
             return arrival
         mins = self._mins
-        if mins and abs(d - mins[0][1]) > self.step:
+        last_stamp, last_arrival = self._last
+        self._last = (stamp, arrival)
+        if mins and abs(d - mins[0][1]) > self.step and not (
+                0.0 < stamp - last_stamp <= arrival - last_arrival + self.step):
             mins.clear()  # a clock step: this frame is the new anchor
         while mins and mins[-1][1] >= d:
             mins.pop()
-        mins.append((arrival, d))
-        while mins[0][0] < arrival - self.window:
+        mins.append((stamp, d))
+        while mins[0][0] < stamp - self.window:
             mins.popleft()
         return stamp + mins[0][1]
 
@@ -487,6 +515,9 @@ class NatNetReceiver:
         self._last_packet = -math.inf
         self._warned_missing = False
         self._clock_map = FrameClock()
+        # The last pose handed on arrived LATE s or more after its undelayed arrival: it
+        # was queued while this process was not reading, and newer frames may be too.
+        self.late = False
         self._source: tuple | None = None  # (host, port) the stream's frames come from
         self._source_t = -math.inf  # when its last frame arrived
 
@@ -647,6 +678,7 @@ class NatNetReceiver:
         t_data = self._clock_map.arrival(frame.timestamp, t_arrival)
         pose = MocapPose(t_data - self.cfg.latency, p, q, frame.frame_number,
                          body.tracking_valid, body.mean_error, t_arrival)
+        self.late = t_arrival - t_data >= LATE
         c.poses += 1
         try:
             self.on_pose(pose)

@@ -234,7 +234,8 @@ def format_table(f: dict) -> str:
                 f"achieved, {r['overruns']} late ticks; tick-start jitter p50 "
                 f"{r['jitter_p50_ms']:.3f} ms, p99 {r['jitter_p99_ms']:.3f} ms (goal <= "
                 f"{g['cpu_jitter_p99_ms']:.1f}); pose to setpoint p50 {r['latency_p50_ms']:.2f} ms, "
-                f"p99 {r['latency_p99_ms']:.2f} ms (goal <= {g['cpu_latency_p99_ms']:.0f})"
+                f"p99 {r['latency_p99_ms']:.2f} ms (goal <= {g['cpu_latency_p99_ms']:.0f}); "
+                f"tick work p50 {r['compute_p50_ms']:.3f} ms, p99 {r['compute_p99_ms']:.3f} ms"
                 + (f"; stopped: {', '.join(r['stopped_processes'])}" if r["stopped_processes"] else ""))
         return "\n".join(lines)
     if f["what"] == "tick":
@@ -377,16 +378,16 @@ def measure_cpu(seconds: float, rates=(200.0, 500.0)) -> dict:
                     w = [e for e in _events(folder / "flights", "loop")
                          if e["t"] - e["window_s"] >= t0 - 1e-6][:need]
                 dead = f.dead()
+        def over(key: str, how) -> float:
+            return float(how([e[key] for e in w])) if w else float("nan")
+
         out["rates"][f"{rate:g}"] = {
             "reports": len(w), "stopped_processes": dead,
-            "cpu_pct": float(np.mean([e["cpu_pct"] for e in w])) if w else float("nan"),
-            "cpu_pct_max": float(np.max([e["cpu_pct"] for e in w])) if w else float("nan"),
-            "rate_hz": float(np.mean([e["rate_hz"] for e in w])) if w else float("nan"),
+            "cpu_pct": over("cpu_pct", np.mean), "cpu_pct_max": over("cpu_pct", np.max),
+            "rate_hz": over("rate_hz", np.mean),
             "overruns": int(sum(e["overruns"] for e in w)),
-            "jitter_p50_ms": float(np.median([e["jitter_p50_ms"] for e in w])) if w else float("nan"),
-            "jitter_p99_ms": float(np.max([e["jitter_p99_ms"] for e in w])) if w else float("nan"),
-            "latency_p50_ms": float(np.median([e["latency_p50_ms"] for e in w])) if w else float("nan"),
-            "latency_p99_ms": float(np.max([e["latency_p99_ms"] for e in w])) if w else float("nan")}
+            **{f"{k}_{p}_ms": over(f"{k}_{p}_ms", np.median if p == "p50" else np.max)
+               for k in ("jitter", "latency", "compute") for p in ("p50", "p99")}}
     return out
 
 
