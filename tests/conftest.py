@@ -11,33 +11,36 @@ from pathlib import Path
 
 import pytest
 
-# Real-time tests run in serial lanes (pyproject: -n 2 --dist loadgroup, the scheduler
+# Real-time tests run in serial lanes (pyproject: -n 3 --dist loadgroup, the scheduler
 # below): two lanes of flights, each on a worker of its own, and a lane of the short
 # real-time tests (a plant in a thread, a zenoh session, a subprocess on a clock) that
 # the worker flying flights-a takes after them. flights-a with the short lane takes about
 # as long as flights-b up to its fleet flights, which close it (pytest_collection_modifyitems).
-# The lockstep and unit tests go to each worker
-# once its lanes are done, below every real-time test's processes: a worker yields the
-# machine (nice 19, in a session whose scheduling group is niced as well) before its
-# first lockstep test, and the processes its tests start inherit it. Where the kernel
-# shares the CPU by session (autogroup), each flight process, started in a session of
-# its own, is a group of its own, and a nice orders only the processes of one group.
-# A flight (a service and a plant process) takes about 0.7 of a core (measured in the
-# demo: companion 40 %, plant 32 %), so two at once are as much as a 2-core machine
-# with one core kept busy carries. A third worker running the lockstep tests beside
-# them, even so yielded, was 1 min 30 s to 2 min faster on an idle machine (pytest 444
-# and 462 s against 520-567 s) but starved them on busy runs: 3 (two of them test
-# defects since fixed), 9 and 6 failed in three runs, the others each a flight's mocap
-# coasting or a plant 0.25-1.5 s behind real time.
+# The third worker runs the lockstep and unit tests from the start, and the other two
+# join it once their lanes are done, below every real-time test's processes: a worker
+# yields the machine (nice 19, in a session whose scheduling group is niced as well)
+# before its first lockstep test, and the processes its tests start inherit it. Where
+# the kernel shares the CPU by session (autogroup), each flight process, started in a
+# session of its own, is a group of its own, and a nice orders only the processes of
+# one group. A flight (a service and a plant process) takes about 0.3 of a core (a solo
+# flight following its field: the service 16.1 %, the plant 15.4 %), so two at once leave
+# the lockstep worker more than a core of an idle machine, and still fit in one core
+# when the other is kept busy.
+# Measured on fresh clones: two workers, the lockstep tests after the lanes: 574.1 s of
+# pytest with one core busy; three workers: 408.7 s busy, 357.9 s idle. (A third worker
+# once starved the flights of busy runs, each a mocap coasting hold or a plant behind
+# real time: a service starved for a while then took its queued mocap frames for a step
+# of Motive's clock, and read them 65 at a time; companion.adapters.natnet now reads and
+# times them as the stream sent them.)
 # Flights shared by several tests (module-scoped fixtures in test_faults.py and
 # test_bringup.py) rely on a module's tests running together, which a lane (one work
 # unit) keeps.
 FLIGHT_LANES = ("flights-a", "flights-b")
 REALTIME_LANES = {
-    **dict.fromkeys(("test_faults.py", "test_plant_mavlink.py", "test_security.py"), "flights-a"),
+    **dict.fromkeys(("test_faults.py", "test_plant_mavlink.py", "test_security.py",
+                     "test_service_notify.py"), "flights-a"),
     **dict.fromkeys(("test_bringup.py", "test_e2e.py", "test_faults_zenoh.py", "test_fleet.py",
-                     "test_landing_flights.py", "test_service_notify.py", "test_soak.py"),
-                    "flights-b"),
+                     "test_landing_flights.py", "test_soak.py"), "flights-b"),
     **dict.fromkeys(("test_bridge.py", "test_flightlog.py", "test_link.py", "test_mocap.py",
                      "test_plant_cli.py", "test_plant_mavsdk.py", "test_plant_natnet.py",
                      "test_zenoh_pose.py", "test_ground_cli.py"), "realtime"),
