@@ -3,43 +3,43 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import fcntl
 import os
 import socket
 import threading
-from pathlib import Path
 
 import pytest
 
 # Real-time tests run in serial lanes (pyproject: -n 3 --dist loadgroup, the scheduler
 # below): two lanes of flights, each on a worker of its own, and a lane of the short
 # real-time tests (a plant in a thread, a zenoh session, a subprocess on a clock) that
-# the worker flying flights-a takes after them. flights-a with the short lane takes about
-# as long as flights-b up to its fleet flights, which close it (pytest_collection_modifyitems).
-# The third worker runs the lockstep and unit tests from the start, and the other two
-# join it once their lanes are done, below every real-time test's processes: a worker
-# yields the machine (nice 19, in a session whose scheduling group is niced as well)
-# before its first lockstep test, and the processes its tests start inherit it. Where
-# the kernel shares the CPU by session (autogroup), each flight process, started in a
-# session of its own, is a group of its own, and a nice orders only the processes of
-# one group. A flight (a service and a plant process) takes about 0.3 of a core (a solo
-# flight following its field: the service 16.1 %, the plant 15.4 %), so two at once leave
-# the lockstep worker more than a core of an idle machine, and still fit in one core
-# when the other is kept busy.
-# Measured on fresh clones: two workers, the lockstep tests after the lanes: 574.1 s of
-# pytest with one core busy; three workers: 408.7 s busy, 357.9 s idle. (A third worker
-# once starved the flights of busy runs, each a mocap coasting hold or a plant behind
-# real time: a service starved for a while then took its queued mocap frames for a step
-# of Motive's clock, and read them 65 at a time; companion.adapters.natnet now reads and
-# times them as the stream sent them.)
+# the worker first done with its flights takes after them; flights-a with the short
+# lane takes about as long as flights-b. The third worker runs the lockstep and unit
+# tests from the start, and the other two join it once their lanes are done, below
+# every real-time test's processes: a worker yields the machine (nice 19, in a session
+# whose scheduling group is niced as well) before its first lockstep test, and the
+# processes its tests start inherit it. Where the kernel shares the CPU by session
+# (autogroup), each flight process, started in a session of its own, is a group of its
+# own, and a nice orders only the processes of one group.
+# A flight (a service and a plant process) takes about 0.3 of a core (a solo flight
+# following its field: the service 16.1 %, the plant 15.4 %) and a fleet flight about
+# 0.7 (three services at 13.4-13.9 %, the plant stepping three vehicles 24.7 %, the
+# router 1.3 %), so the two lanes' flights fit in one core when the other is kept busy,
+# and leave the lockstep worker the rest. Measured on fresh clones, pytest's time: two
+# workers, the lockstep tests after the lanes, 574.1 s with one core busy; three
+# workers, 408.7 s busy and 357.9 s idle with the fleet flights alone on the machine
+# (each other real-time test waiting for them), 327.6 s idle beside the other lane.
+# (A third worker once starved the flights of busy runs, each a mocap coasting hold or
+# a plant behind real time: a service starved for a while then took its queued mocap
+# frames for a step of Motive's clock and read them 65 at a time;
+# companion.adapters.natnet now reads and times them as the stream sent them.)
 # Flights shared by several tests (module-scoped fixtures in test_faults.py and
 # test_bringup.py) rely on a module's tests running together, which a lane (one work
 # unit) keeps.
 FLIGHT_LANES = ("flights-a", "flights-b")
 REALTIME_LANES = {
-    **dict.fromkeys(("test_faults.py", "test_plant_mavlink.py", "test_security.py",
-                     "test_service_notify.py"), "flights-a"),
-    **dict.fromkeys(("test_bringup.py", "test_e2e.py", "test_faults_zenoh.py", "test_fleet.py",
+    **dict.fromkeys(("test_bringup.py", "test_faults.py", "test_plant_mavlink.py",
+                     "test_security.py", "test_service_notify.py"), "flights-a"),
+    **dict.fromkeys(("test_e2e.py", "test_faults_zenoh.py", "test_fleet.py",
                      "test_landing_flights.py", "test_soak.py"), "flights-b"),
     **dict.fromkeys(("test_bridge.py", "test_flightlog.py", "test_link.py", "test_mocap.py",
                      "test_plant_cli.py", "test_plant_mavsdk.py", "test_plant_natnet.py",
@@ -50,15 +50,6 @@ LANES = (*FLIGHT_LANES, "realtime")  # in the order the lane workers take them
 # config property) is marked so: it goes with the lockstep and unit tests, not the lane.
 LOCKSTEP_MARK = "lockstep"
 LOCKSTEP_NICE = 19
-# A fleet flight (a router, a plant stepping three vehicles, three services: about 1.1
-# cores) overcommits a 2-core machine beside the other lane's flight and the lockstep
-# work, and its services starve (measured on an idle run: tick jitter p99 41 ms, 93 of
-# their 100 Hz, a coasting hold at take-off). A test marked ``machine`` runs with no
-# other real-time test: it holds the machine lock exclusively, every other real-time
-# test shares it. The lockstep and unit tests, below them all, go on beside it. Taken
-# outside pytest-timeout's protocol, so waiting for the lock is not counted as the
-# test's time.
-MACHINE_MARK = "machine"
 
 
 def _lane(item) -> str | None:
@@ -90,58 +81,8 @@ def pytest_runtest_setup(item):
 
 
 def pytest_configure(config):
-    config.addinivalue_line("markers", f"{MACHINE_MARK}: runs with no other test beside it")
     config.addinivalue_line("markers", f"{LOCKSTEP_MARK}: starts nothing on a clock (not in "
                             "its file's real-time lane)")
-
-
-def _machine_files(config) -> tuple[Path, Path]:
-    """The lock files every worker of this run shares (in the run's temporary root)."""
-    base = config._tmp_path_factory.getbasetemp()
-    root = base.parent if hasattr(config, "workerinput") else base
-    return root / "machine.gate", root / "machine.lock"
-
-
-@pytest.hookimpl(hookwrapper=True, tryfirst=True)
-def pytest_runtest_protocol(item, nextitem):
-    """Real-time tests: readers pass the gate, share the lock, and leave the gate; a
-    ``machine`` test closes the gate (no new reader), then waits for the readers to
-    end: writers are not starved by a stream of short tests."""
-    exclusive = item.get_closest_marker(MACHINE_MARK) is not None
-    if not exclusive and _lane(item) is None:
-        yield
-        return
-    gate_path, lock_path = _machine_files(item.config)
-    with open(gate_path, "a") as gate, open(lock_path, "a") as lock:
-        fcntl.flock(gate, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
-        fcntl.flock(lock, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH)
-        if not exclusive:
-            fcntl.flock(gate, fcntl.LOCK_UN)
-        try:
-            yield
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-            fcntl.flock(gate, fcntl.LOCK_UN)
-
-
-@pytest.hookimpl(tryfirst=True)
-def pytest_xdist_make_scheduler(config, log):
-    """--dist loadgroup, with the lanes handed to the first two workers first (one takes
-    flights-a, then realtime; the other flights-b), never to other workers (with -n
-    above 2) while those live."""
-    from xdist.scheduler import LoadGroupScheduling
-
-    class LaneScheduling(LoadGroupScheduling):
-        def _assign_work_unit(self, node) -> None:
-            if _worker_index(node.workerinput["workerid"]) < len(FLIGHT_LANES):
-                pick = next((lane for lane in LANES if lane in self.workqueue), None)
-            else:  # anything but a lane, unless only lanes are left (never while those live)
-                pick = next((scope for scope in self.workqueue if scope not in LANES), None)
-            if pick is not None:
-                self.workqueue.move_to_end(pick, last=False)
-            super()._assign_work_unit(node)
-
-    return LaneScheduling(config, log)
 
 
 # The lockstep modules with the longest single tests, queued first so that no worker is
@@ -151,16 +92,11 @@ LONG_FIRST = ("test_reproduce.py", "test_robustness.py", "test_thrust_curve.py",
               "test_wind.py", "test_companion_lockstep.py", "test_fuzz.py")
 
 
-# The ``machine`` tests (the fleet flights, alone on the machine: 59 s) go last in their
-# lane, once the other lane's real-time tests are done, so that its worker runs lockstep
-# tests meanwhile (yielded) instead of waiting for the lock: in the middle of flights-b
-# they left the worker of flights-a idle for 58 s (idle run, 217fd62).
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     rank = {name: i for i, name in enumerate(LONG_FIRST)}
     # stable: else as collected
-    items.sort(key=lambda item: (rank.get(item.path.name, len(rank)),
-                                 item.get_closest_marker(MACHINE_MARK) is not None))
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
     for item in items:
         lane = _lane(item)
         if lane is not None:

@@ -156,7 +156,6 @@ def _wait_near(f, dests, within: float, timeout: float) -> None:
 DESTINATIONS = ((1.6, 1.6), (1.6, -0.6), (-0.8, 2.6))
 
 
-@pytest.mark.machine
 @pytest.mark.timeout(180)
 def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
     specs = list(CROSSING) + [destination((-0.8, 2.6, -0.5))]
@@ -197,7 +196,6 @@ def test_three_vehicles_on_loopback_keep_their_separation(tmp_path):
         assert np.hypot(P[k][i, 0] - dest[0], P[k][i, 1] - dest[1]) < 0.35, (k, P[k][i])
 
 
-@pytest.mark.machine
 @pytest.mark.timeout(180)
 def test_router_down_and_back_the_fleet_flies_on_and_reconnects(tmp_path):
     """zenoh is not in the control path: with the router killed the vehicles keep
