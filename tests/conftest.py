@@ -85,6 +85,26 @@ def pytest_configure(config):
                             "its file's real-time lane)")
 
 
+@pytest.hookimpl(tryfirst=True)
+def pytest_xdist_make_scheduler(config, log):
+    """--dist loadgroup, with the lanes handed to the first two workers first (one takes
+    flights-a, then realtime; the other flights-b), never to other workers (with -n
+    above 2) while those live."""
+    from xdist.scheduler import LoadGroupScheduling
+
+    class LaneScheduling(LoadGroupScheduling):
+        def _assign_work_unit(self, node) -> None:
+            if _worker_index(node.workerinput["workerid"]) < len(FLIGHT_LANES):
+                pick = next((lane for lane in LANES if lane in self.workqueue), None)
+            else:  # anything but a lane, unless only lanes are left (never while those live)
+                pick = next((scope for scope in self.workqueue if scope not in LANES), None)
+            if pick is not None:
+                self.workqueue.move_to_end(pick, last=False)
+            super()._assign_work_unit(node)
+
+    return LaneScheduling(config, log)
+
+
 # The lockstep modules with the longest single tests, queued first so that no worker is
 # left running one alone at the end: in collection order, the 57 s reproduce test began
 # as the lanes ended and ran 30 s past every other test (idle run, 3 workers).
