@@ -460,8 +460,9 @@ def test_frame_clock_takes_out_delivery_delays_and_follows_clock_steps():
     assert np.abs(err).max() < 1e-9
     # A frame 40 ms late is timed as undelayed (by its arrival it would be 36 ms off).
     assert fc.arrival(10.0, 10.0 + base + 0.04) == pytest.approx(10.0 + base + 0.004, abs=1e-9)
-    # This process stalled (0.8 s, and 1.5 s: past the autopilot's offboard timeout) and reads the
-    # frames queued meanwhile at once: each timed by its stamp, as if undelayed.
+    # This process stalled (0.8 s, and 1.5 s: past the autopilot's offboard timeout)
+    # and reads the frames queued meanwhile at once: each timed by its stamp, as if
+    # undelayed.
     k0 = 1201
     for stall in (0.8, 1.5):
         n = round(stall * 120)

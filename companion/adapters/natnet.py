@@ -446,10 +446,10 @@ class FrameClock:
     """When a frame's data arrived, had nothing delayed it: Motive's timestamp (s) plus
     the smallest (arrival - timestamp) seen over the stream's last ``window`` s (by its
     timestamps, not by arrival: the frames a stall of this process queued are timed on
-    the offset from before it, up to ``window`` s of them), the least delayed frame. A busy host delivers frames late and in bursts (measured: tens of ms
-    on a loaded 2-core machine); stamped by arrival, a late pose is taken for a newer
-    one, and at 1.4 m/s 20 ms is 28 mm, which the estimator's gate rejects as an
-    outlier.
+    the offset from before it, up to ``window`` s of them), the least delayed frame. A
+    busy host delivers frames late and in bursts (measured: tens of ms on a loaded
+    2-core machine); stamped by arrival, a late pose is taken for a newer one, and at
+    1.4 m/s 20 ms is 28 mm, which the estimator's gate rejects as an outlier.
 
     A step of (arrival - timestamp) beyond ``step`` s re-anchors at once, so the time
     falls back to the arrival, when Motive's clock itself stepped: its timestamp went

@@ -378,6 +378,7 @@ def measure_cpu(seconds: float, rates=(200.0, 500.0)) -> dict:
                     w = [e for e in _events(folder / "flights", "loop")
                          if e["t"] - e["window_s"] >= t0 - 1e-6][:need]
                 dead = f.dead()
+
         def over(key: str, how) -> float:
             return float(how([e[key] for e in w])) if w else float("nan")
 
