@@ -21,13 +21,11 @@ import asyncio
 import contextlib
 import dataclasses
 import gc
-import itertools
 import json
 import logging
 import math
 import multiprocessing
 import os
-import resource
 import selectors
 import time
 from collections.abc import Coroutine
@@ -35,7 +33,6 @@ from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-import numpy as np
 
 from companion.flight.autopilot import Flavour, flavour
 from companion.config import Config
@@ -44,13 +41,14 @@ from companion.flight.guidance import FieldGuidance
 from companion.adapters.flightlog import STOPPED
 from companion.flight.supervisor import FLYING, Action
 from companion.flight.values import Health, MocapPose, Transition
+from companion.pacing import LoopStats, TickPacer
 from fields.certification import Box, certify
 from fields.field import Field
 from fields.flatness import YawMode
 from fields.paper import EXAMPLES
 from fields.spec import SpecError
 
-__all__ = ["CompanionService", "ServiceError", "LoopStats", "load_field", "certify_region"]
+__all__ = ["CompanionService", "ServiceError", "load_field", "certify_region"]
 
 log = logging.getLogger("flatfield.companion")
 
@@ -141,60 +139,6 @@ def run_service(main: Coroutine):
         return runner.run(main)
 
 
-@dataclasses.dataclass
-class LoopStats:
-    """Control-loop timing, for `flatfield bench loop` and the summary (seconds)."""
-
-    ticks: int = 0
-    pose_ticks: int = 0  # ticks a mocap pose's arrival started
-    overruns: int = 0  # timer ticks started more than one period late
-    setpoints: int = 0
-    poses_used: int = 0  # entries ever added to pose_to_setpoint
-    # How late each tick started: after its timer's deadline, or after the arrival of the
-    # pose that woke it.
-    lateness: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
-    compute: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
-    pose_to_setpoint: deque = dataclasses.field(default_factory=lambda: deque(maxlen=20000))
-    _last: tuple | None = None  # (t, cpu s, ticks, overruns, poses_used) at the last report
-
-    def report(self, t: float) -> dict | None:
-        """The loop since the last report (None the first time): the process's CPU (all
-        its threads, from its own rusage) in % of one core, the achieved rate, late
-        ticks, the tick-start jitter (how late ticks started, against what was due) and
-        the latency from a mocap pose's arrival to the first setpoint bytes that used it
-        (ms, p50/p99), and the wall time of each tick's work, from its start to its end
-        (ms, p50/p99)."""
-        ru = resource.getrusage(resource.RUSAGE_SELF)
-        now = (t, ru.ru_utime + ru.ru_stime, self.ticks, self.overruns, self.poses_used)
-        last, self._last = self._last, now
-        if last is None or t <= last[0]:
-            return None
-        wall, n, m = t - last[0], now[2] - last[2], now[4] - last[4]
-        jitter = [x * 1e3 for x in _newest(self.lateness, n)]
-        latency = [x * 1e3 for x in _newest(self.pose_to_setpoint, m)]
-        compute = [x * 1e3 for x in _newest(self.compute, n)]
-        return {"cpu_pct": round(100.0 * (now[1] - last[1]) / wall, 2),
-                "rate_hz": round(n / wall, 2), "overruns": now[3] - last[3],
-                "jitter_p50_ms": _percentile(jitter, 50), "jitter_p99_ms": _percentile(jitter, 99),
-                "latency_p50_ms": _percentile(latency, 50),
-                "latency_p99_ms": _percentile(latency, 99),
-                "compute_p50_ms": _percentile(compute, 50),
-                "compute_p99_ms": _percentile(compute, 99), "window_s": round(wall, 3)}
-
-
-def _wake(waiter: asyncio.Future) -> None:
-    if not waiter.done():
-        waiter.set_result(None)
-
-
-def _newest(values: deque, n: int) -> list:
-    return list(itertools.islice(reversed(values), min(n, len(values))))
-
-
-def _percentile(values: list, q: float) -> float:
-    return round(float(np.percentile(values, q)), 4) if values else math.nan
-
-
 class CompanionService:
     """One vehicle's service. ``await run(stop)`` returns the exit code."""
 
@@ -217,8 +161,8 @@ class CompanionService:
         self._inbox: deque = deque(maxlen=1000)  # (kind, measurement) awaiting the next tick
         self._tasks: set[asyncio.Task] = set()
         self._last_pose: MocapPose | None = None
-        self._pose_due: float | None = None  # arrival of the first pose since the last tick
-        self._waiter: asyncio.Future | None = None  # the loop's wait for its next tick
+        self.pacer = TickPacer(cfg.control.rate_hz, self.stats, spin=cfg.control.spin_ms * 1e-3,
+                               clock=clock)
         self._forwarded_seq: int | None = None
         self._boot = clock()
         self._next_state = 0.0
@@ -388,10 +332,7 @@ class CompanionService:
     # of its arrival, instead of up to a control period later.
     def _on_pose(self, pose: MocapPose) -> None:
         self._inbox.append(("pose", pose))
-        if self._pose_due is None:
-            self._pose_due = pose.t_arrival
-        if self._waiter is not None:
-            _wake(self._waiter)
+        self.pacer.pose_arrived(pose.t_arrival)
 
     def _on_imu(self, t: float, accel_body) -> None:
         self._inbox.append(("imu", (t, accel_body)))
@@ -446,61 +387,14 @@ class CompanionService:
         return code
 
     async def _loop(self, stop: asyncio.Event, until=None) -> None:
-        """Ticks started by the mocap (each pose's arrival) and by a timer, so that the
-        setpoint stream never pauses longer than one control period: at rate_hz with
-        mocap below it, about rate_hz + the mocap rate ticks a second. The wait is the
-        selector's (to the microsecond, :func:`event_loop`), not a spin (unless
-        control.spin_ms asks for one)."""
-        loop = asyncio.get_running_loop()
-        period = 1.0 / self.cfg.control.rate_hz
-        # A pose flood (a misconfigured or hostile source) starts ticks no closer than
-        # this after the last pose-started one: four times the control rate, far above
-        # any mocap's. A pose just after a timer tick starts its own at once.
-        min_gap = period / 4.0
+        """Ticks when the pacer starts them (companion.pacing.TickPacer: each pose's
+        arrival and a timer on absolute deadlines), each followed by the neighbours'
+        refresh and the forwarding of the pose to the autopilot when those are due."""
+        pacer = self.pacer
         fwd_period = 1.0 / self.cfg.mocap.forward_hz
-        next_tick = self.clock()
-        next_fwd = next_tick
-        last_pose_start = -math.inf
-        spin = self.cfg.control.spin_ms * 1e-3
-        served = False
+        next_fwd = self.clock()
         while not stop.is_set() and (until is None or not until()):
-            now = self.clock()
-            pose_due = self._pose_due
-            due = next_tick if pose_due is None else max(pose_due, last_pose_start + min_gap)
-            if now < due - spin:
-                waiter = self._waiter = loop.create_future()
-                timer = loop.call_later(due - spin - now, _wake, waiter)
-                try:
-                    await waiter
-                finally:
-                    timer.cancel()
-                    self._waiter = None
-                continue
-            if now < due:  # control.spin_ms: poll (I/O still served) for the rest
-                await asyncio.sleep(0)
-                continue
-            if pose_due is None and not served:
-                # A timer tick: one more pass of the loop first, so the callbacks for what
-                # the last select saw (poses that arrived while the process was not
-                # scheduled) run before the tick; else a stalled loop wakes to a tick that
-                # judges the mocap by stale poses (measured: a 169 ms stall, a coasting
-                # failsafe, the poses in the socket all along).
-                served = True
-                await asyncio.sleep(0)
-                continue
-            served = False
-            self._pose_due = None
-            start = self.clock()
-            self.stats.lateness.append(start - due)
-            if pose_due is not None:
-                last_pose_start = start
-                self.stats.pose_ticks += 1
-                next_tick = start + period
-            elif start - next_tick > period:
-                self.stats.overruns += 1
-                next_tick = start + period  # late: do not burst to catch up
-            else:
-                next_tick += period
+            start = await pacer.next()
             self._tick(start)
             if self._neighbours_due(start):
                 self._spawn(self._refresh_neighbours())

@@ -43,7 +43,7 @@ REALTIME_LANES = {
                      "test_landing_flights.py", "test_soak.py"), "flights-b"),
     **dict.fromkeys(("test_bridge.py", "test_flightlog.py", "test_link.py", "test_mocap.py",
                      "test_plant_cli.py", "test_plant_mavsdk.py", "test_plant_natnet.py",
-                     "test_zenoh_pose.py", "test_ground_cli.py"), "realtime"),
+                     "test_zenoh_pose.py", "test_ground_cli.py", "test_pacing.py"), "realtime"),
 }
 LANES = (*FLIGHT_LANES, "realtime")  # in the order the lane workers take them
 # A test in a lane's file that starts nothing on a clock (a lockstep flight, a parser or

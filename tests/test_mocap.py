@@ -95,9 +95,18 @@ def test_unicast_poses_match_plant_truth_and_the_right_body_is_picked(version):
         assert all(p.tracking_valid and p.mean_error > 0 for p in poses)
         # Timed by Motive's stamps on the least delayed arrival (FrameClock): never later
         # than arrival - latency, and spaced as the frames were exposed (120 Hz).
+        # How late the host delivered a frame is the scheduler's, not the receiver's: what
+        # holds whatever the machine's load is the clock's own rule. Each time is the
+        # frame's stamp on the least (arrival - stamp) so far: the frame that set it is
+        # timed at its arrival less the latency, and between two frames that set none the
+        # offset is unchanged, so their times are their stamps' spacing (120 Hz, to the
+        # plant's physics step), however their arrivals bunched.
         assert all(p.t <= p.t_arrival - 0.004 + 1e-9 for p in poses)
-        assert all(p.t > p.t_arrival - 0.004 - 0.05 for p in poses)
-        assert np.diff([p.t for p in poses[len(poses) // 2:]]) == pytest.approx(1 / 120, abs=2e-3)
+        lag = [p.t_arrival - 0.004 - p.t for p in poses]
+        assert min(lag) == pytest.approx(0.0, abs=1e-9)
+        steady = [b.t - a.t for a, b, d in zip(poses, poses[1:], lag[1:]) if d > 1e-9]
+        assert len(steady) >= len(poses) // 2
+        assert steady == pytest.approx([1 / 120] * len(steady), abs=2e-3)
         span = poses[-1].t_arrival - poses[0].t_arrival
         rate = (len(poses) - 1) / span
         print(f"NatNet {version}: {len(poses)} poses in {elapsed:.2f} s, {rate:.1f} Hz")
@@ -512,14 +521,17 @@ def test_frames_queued_while_the_process_stalled_are_read_at_once_and_timed_by_t
                 await asyncio.sleep(0.01)
             n_before = len(poses)
             time.sleep(1.0)  # the loop blocked: nothing read, the plant's thread streams on
-            t_resumed = time.monotonic()
+            # Frames the plant surely sent meanwhile (less the one its thread may be
+            # sending now: counted first), so queued in the socket: loopback UDP queues a
+            # datagram in the receiver's socket within sendto. No drops: frame n is seq n.
+            queued = plant.natnet.frames_sent - 1
             await asyncio.sleep(0.3)
             counter.cancel()
             await r.close()
-            return n_before, t_resumed
-        n_before, t_resumed = asyncio.run(main())
+            return n_before, queued
+        n_before, queued = asyncio.run(main())
     after = poses[n_before:]
-    backlog = [p for p, k in after if p.t_arrival < t_resumed + 0.005 or k == after[0][1]]
+    backlog = [p for p, k in after if p.seq <= queued]
     in_first_pass = [p for p, k in after if k == after[0][1]]
     live = [p for p, k in after if k != after[0][1]]
     span = backlog[-1].t - backlog[0].t
@@ -527,10 +539,13 @@ def test_frames_queued_while_the_process_stalled_are_read_at_once_and_timed_by_t
           f"first pass; their times span {span:.3f} s; newest {backlog[-1].t_arrival - backlog[-1].t:.4f} s "
           f"before its arrival; {len(live)} live poses after")
     assert len(backlog) > _Protocol.DRAIN + 1  # more than one drain's worth was queued
-    assert len(in_first_pass) == len(backlog)
+    assert in_first_pass[:len(backlog)] == backlog  # every one in the first pass
     # Timed by their stamps: one frame period apart (the plant's 120 Hz, within a
-    # millisecond: its frames' stamps are its clock), not the arrival's microseconds.
-    dt = np.diff([p.t for p in backlog])
+    # millisecond: its frames' stamps are its clock), not the arrival's microseconds;
+    # and the stream after them goes on, none lost, its first frame a period on.
+    stream = in_first_pass + live
+    assert [p.seq for p in stream] == list(range(stream[0].seq, stream[0].seq + len(stream)))
+    dt = np.diff([p.t for p in in_first_pass + live[:1]])
     assert np.all(np.abs(dt - 1 / 120) < 1e-3), dt
-    assert backlog[-1].t_arrival - backlog[-1].t < 2 / 120 + 0.01
-    assert len(live) > 20 and all(p.t_arrival - p.t < 0.05 for p in live)
+    assert all(p.t <= p.t_arrival + 1e-9 for p in stream)
+    assert len(live) > 10  # 0.3 s of the 120 Hz stream went on after

@@ -1,0 +1,90 @@
+"""The control loop's pacer (companion.pacing.TickPacer) against a real mocap stream: the
+emulated plant's NatNet server in a thread, the companion's NatNetReceiver on a real
+socket, and the process's loop held the way a starved companion computer holds it."""
+from __future__ import annotations
+
+import asyncio
+import time
+
+import pytest
+
+from companion.adapters.natnet import NatNetReceiver
+from companion.config import MocapConfig
+from companion.pacing import LoopStats, TickPacer
+from companion.service import event_loop
+from conftest import plant_in_thread
+from sitl_plant.natnet import NatNetConfig
+from sitl_plant.runner import PlantConfig
+
+pytestmark = pytest.mark.timeout(60)
+
+RATE_HZ = 200.0
+STALL = 0.7  # s the loop is held: a process starved of its cores (SERVICE_STALL, test_faults)
+
+
+def _fly_pacer(hold: str) -> tuple[int, int, list[float]]:
+    """Ticks paced by a TickPacer at RATE_HZ, started by the poses of a real stream too;
+    at the 100th pose the loop is held STALL s: in the work of the tick it started
+    (``hold="tick"``), or in a callback between the pose's arrival and its tick
+    (``hold="pose"``). Returns (frames the plant had surely sent when the hold ended, the
+    newest frame the receiver had handed on when the first tick after it started, the
+    tick starts)."""
+    nn = NatNetConfig(command_port=0, position_noise=0.0, attitude_noise=0.0, jitter=0.0)
+    cfg = PlantConfig(vehicles=1, mavlink="udp://127.0.0.1:9?local=0", natnet=nn)
+    with plant_in_thread(cfg) as plant:
+        host, port = plant.natnet.command_address
+
+        async def main():
+            loop = asyncio.get_running_loop()
+            pacer = TickPacer(RATE_HZ, LoopStats(), clock=time.monotonic)
+            newest = [0]
+            sent = [None]
+            held = [False]
+
+            def stall():
+                time.sleep(STALL)
+                # Less the one the plant's thread may be sending right now (counted first).
+                sent[0] = plant.natnet.frames_sent - 1
+
+            def on_pose(p):
+                newest[0] = p.seq
+                if hold == "pose" and p.seq >= 100 and not held[0]:
+                    held[0] = True
+                    loop.call_soon(stall)  # runs before the tick this pose wakes
+                pacer.pose_arrived(p.t_arrival)
+
+            r = NatNetReceiver(MocapConfig(server=host, command_port=port), on_pose)
+            await r.start()
+            assert await r.wait_connected(5.0)
+            starts, after = [], None
+            try:
+                while len(starts) < 1000:
+                    starts.append(await pacer.next())
+                    if sent[0] is not None and after is None:
+                        after = newest[0]  # the first tick after the hold
+                        break
+                    if hold == "tick" and newest[0] >= 100 and not held[0]:
+                        held[0] = True
+                        stall()  # this tick's work held the loop
+            finally:
+                await r.close()
+            return sent[0], after, starts
+
+        with asyncio.Runner(loop_factory=event_loop) as runner:
+            return runner.run(main())
+
+
+@pytest.mark.parametrize("hold", ["tick", "pose"])
+def test_the_first_tick_after_the_loop_was_held_has_read_the_frames_queued_meanwhile(hold):
+    """Held 0.7 s, the loop starts its next tick only after its socket's queue (84 frames
+    of the plant's 120 Hz) is read: that tick's newest pose is the last frame the plant
+    sent before the hold ended, not one from before it, which would have the estimator
+    judge the mocap lost (no pose for 0.7 s) and land the vehicle. Loopback UDP queues a
+    datagram in the receiver's socket within sendto, so 'sent' is 'in the socket'."""
+    sent, newest, starts = _fly_pacer(hold)
+    assert sent is not None, "the loop was never held"
+    gap = max(b - a for a, b in zip(starts, starts[1:]))
+    print(f"held in the {hold}: tick gap {gap:.3f} s; {sent} frames sent by the end of it, "
+          f"frame {newest} the newest at the first tick after")
+    assert gap >= STALL
+    assert newest >= sent
