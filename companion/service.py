@@ -41,7 +41,7 @@ from companion.flight.guidance import FieldGuidance
 from companion.adapters.flightlog import STOPPED
 from companion.flight.supervisor import FLYING, Action
 from companion.flight.values import Health, MocapPose, Transition
-from companion.pacing import LoopStats, TickPacer
+from companion.adapters.pacing import LoopStats, TickPacer
 from fields.certification import Box, certify
 from fields.field import Field
 from fields.flatness import YawMode
@@ -387,9 +387,9 @@ class CompanionService:
         return code
 
     async def _loop(self, stop: asyncio.Event, until=None) -> None:
-        """Ticks when the pacer starts them (companion.pacing.TickPacer: each pose's
-        arrival and a timer on absolute deadlines), each followed by the neighbours'
-        refresh and the forwarding of the pose to the autopilot when those are due."""
+        """Ticks when the pacer starts them (adapters.pacing.TickPacer: each pose's arrival
+        and a timer on absolute deadlines), each followed by the neighbours' refresh and
+        the forwarding of the pose to the autopilot when those are due."""
         pacer = self.pacer
         fwd_period = 1.0 / self.cfg.mocap.forward_hz
         next_fwd = self.clock()

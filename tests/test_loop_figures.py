@@ -4,7 +4,7 @@ report's tick work taken from its own ticks only."""
 import numpy as np
 
 from companion.lab.bench import _missed_periods
-from companion.pacing import LoopStats
+from companion.adapters.pacing import LoopStats
 
 
 def test_missed_periods_counts_gaps_not_ticks():

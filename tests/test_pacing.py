@@ -1,6 +1,7 @@
-"""The control loop's pacer (companion.pacing.TickPacer) against a real mocap stream: the
-emulated plant's NatNet server in a thread, the companion's NatNetReceiver on a real
-socket, and the process's loop held the way a starved companion computer holds it."""
+"""The control loop's pacer (companion.adapters.pacing.TickPacer) against a real mocap
+stream: the emulated plant's NatNet server in a thread, the companion's NatNetReceiver on
+a real socket, and the process's loop held the way a starved companion computer holds
+it."""
 from __future__ import annotations
 
 import asyncio
@@ -10,7 +11,7 @@ import pytest
 
 from companion.adapters.natnet import NatNetReceiver
 from companion.config import MocapConfig
-from companion.pacing import LoopStats, TickPacer
+from companion.adapters.pacing import LoopStats, TickPacer
 from companion.service import event_loop
 from conftest import plant_in_thread
 from sitl_plant.natnet import NatNetConfig

@@ -345,10 +345,10 @@ def measure_cpu(seconds: float, rates=(200.0, 500.0)) -> dict:
     """The service process as it flies: the plant, a zenoh router and the service each a
     process of their own (companion.lab.loopback, one vehicle), mocap at 120 Hz, zenoh,
     the flight log and the tlog on. Per control rate, the service's own "loop" events
-    (companion.pacing.LoopStats.report, every LOOP_REPORT_S) over ``seconds`` of the
-    limit cycle from FOLLOW + CPU_SETTLE_S: CPU in % of one core (its own rusage, all
-    its threads), tick-start jitter and mocap-arrival-to-setpoint latency (p50 as the
-    median of the reports', p99 as the worst report's)."""
+    (companion.adapters.pacing.LoopStats.report, every LOOP_REPORT_S) over ``seconds``
+    of the limit cycle from FOLLOW + CPU_SETTLE_S: CPU in % of one core (its own
+    rusage, all its threads), tick-start jitter and mocap-arrival-to-setpoint latency
+    (p50 as the median of the reports', p99 as the worst report's)."""
     import tempfile
     from pathlib import Path
 
