@@ -26,10 +26,11 @@ STALL = 0.7  # s the loop is held: a process starved of its cores (SERVICE_STALL
 def _fly_pacer(hold: str) -> tuple[int, int, list[float]]:
     """Ticks paced by a TickPacer at RATE_HZ, started by the poses of a real stream too;
     at the 100th pose the loop is held STALL s: in the work of the tick it started
-    (``hold="tick"``), or in a callback between the pose's arrival and its tick
-    (``hold="pose"``). Returns (frames the plant had surely sent when the hold ended, the
-    newest frame the receiver had handed on when the first tick after it started, the
-    tick starts)."""
+    (``hold="tick"``), in a callback between the pose's arrival and its tick
+    (``hold="pose"``), or just after the pacer's next look at the clock, which finds
+    that tick due (``hold="clock"``). Returns (frames the plant had surely sent when the
+    hold ended, the newest frame the receiver had handed on when the first tick after
+    it started, the tick starts)."""
     nn = NatNetConfig(command_port=0, position_noise=0.0, attitude_noise=0.0, jitter=0.0)
     cfg = PlantConfig(vehicles=1, mavlink="udp://127.0.0.1:9?local=0", natnet=nn)
     with plant_in_thread(cfg) as plant:
@@ -37,21 +38,33 @@ def _fly_pacer(hold: str) -> tuple[int, int, list[float]]:
 
         async def main():
             loop = asyncio.get_running_loop()
-            pacer = TickPacer(RATE_HZ, LoopStats(), clock=time.monotonic)
             newest = [0]
             sent = [None]
             held = [False]
+            armed = [False]
 
             def stall():
                 time.sleep(STALL)
                 # Less the one the plant's thread may be sending right now (counted first).
                 sent[0] = plant.natnet.frames_sent - 1
 
+            def clock():
+                t = time.monotonic()
+                if armed[0]:
+                    armed[0] = False
+                    stall()  # held right after this read: the pacer acts on the old time
+                return t
+
+            pacer = TickPacer(RATE_HZ, LoopStats(), clock=clock)
+
             def on_pose(p):
                 newest[0] = p.seq
-                if hold == "pose" and p.seq >= 100 and not held[0]:
+                if p.seq >= 100 and not held[0] and hold in ("pose", "clock"):
                     held[0] = True
-                    loop.call_soon(stall)  # runs before the tick this pose wakes
+                    if hold == "pose":
+                        loop.call_soon(stall)  # runs before the tick this pose wakes
+                    else:
+                        armed[0] = True
                 pacer.pose_arrived(p.t_arrival)
 
             r = NatNetReceiver(MocapConfig(server=host, command_port=port), on_pose)
@@ -75,7 +88,7 @@ def _fly_pacer(hold: str) -> tuple[int, int, list[float]]:
             return runner.run(main())
 
 
-@pytest.mark.parametrize("hold", ["tick", "pose"])
+@pytest.mark.parametrize("hold", ["tick", "pose", "clock"])
 def test_the_first_tick_after_the_loop_was_held_has_read_the_frames_queued_meanwhile(hold):
     """Held 0.7 s, the loop starts its next tick only after its socket's queue (84 frames
     of the plant's 120 Hz) is read: that tick's newest pose is the last frame the plant

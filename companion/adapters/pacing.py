@@ -83,9 +83,12 @@ class TickPacer:
     saw. A tick that starts more than a period late (the process was not scheduled, or
     a tick's work held the loop) waits two: the first pass's select is the first since
     the process ran again, and its callbacks run only after this task's turn in that
-    pass. A tick straight after such a stall would judge the mocap by poses from before
-    it, with the frames queued meanwhile still in the socket (measured: a 0.7 s stop of
-    the process landed the vehicle on "estimate lost" when it fell in a tick's work)."""
+    pass. So do the passes again when the process was held during one, or between the
+    look at the clock that found the tick due and its start. A tick straight after
+    such a stall would judge the mocap by poses from before it, with the frames queued
+    meanwhile still in the socket (measured: a 0.7 s stop of the process landed the
+    vehicle on "estimate lost", once where it fell in a tick's work and once where it
+    fell between a timer tick's pass and the select after it)."""
 
     def __init__(self, rate_hz: float, stats: LoopStats, *, spin: float = 0.0,
                  clock: Callable[[], float]) -> None:
@@ -112,12 +115,16 @@ class TickPacer:
     async def next(self) -> float:
         """Wait for the next tick; returns its start time."""
         loop = asyncio.get_running_loop()
-        period, spin = self.period, self.spin
+        clock, period, spin = self.clock, self.period, self.spin
         if self._next_tick is None:
-            self._next_tick = self.clock()
+            self._next_tick = clock()
         passes = 0
+        last = clock()
         while True:
-            now = self.clock()
+            now = clock()
+            if now - last > period:
+                passes = 0  # held since the last look: the passes start again
+            last = now
             pose_due = self._pose_due
             due = (self._next_tick if pose_due is None
                    else max(pose_due, self._last_pose_start + self.min_gap))
@@ -137,9 +144,11 @@ class TickPacer:
                 passes += 1
                 await asyncio.sleep(0)
                 continue
-            break
+            start = clock()
+            if start - now <= period:
+                break
+            # Held between the look and the start: look again.
         self._pose_due = None
-        start = self.clock()
         stats = self.stats
         stats.lateness.append(start - due)
         if pose_due is not None:
