@@ -17,7 +17,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from companion.flight.autopilot import ARDUPILOT, PX4
 from companion.config import LinkConfig
-from companion.adapters.link import HeartbeatTimeout, LinkError, LinkUrl, MavlinkLink, load_signing_key, parse_url
+from companion.adapters.link import (BootClock, HeartbeatTimeout, LinkError, LinkUrl, MavlinkLink,
+                                     load_signing_key, parse_url)
 from companion.adapters.preflight import preflight
 from companion.flight.values import MocapPose
 from fields.rotation import quat_to_euler
@@ -704,3 +705,37 @@ def test_a_signing_link_verifies_every_frame_before_it_counts(tmp_path):
     assert link._feed(signed, datagram=True) and link.telemetry.body_rates == (1.0, 2.0, 3.0)
     assert not link._feed(signed, datagram=True) and link.stats.replayed == 1
     assert link.stats.rx == 1
+
+
+def test_body_rates_are_timed_by_the_autopilot_stamp_so_a_queued_backlog_stays_old():
+    """ATTITUDE every 20 ms, each read 1-3 ms after its stamp; then the process held
+    0.7 s, and the 35 messages queued meanwhile read in one burst at its end: each
+    sample's rates_t is its own stamp on the fastest message's offset, so the burst spans
+    the 0.7 s it was sampled over instead of all being 'now' (the estimator then drops
+    the ones older than its filter instead of fusing them as the vehicle's rates now)."""
+    now = [100.0]
+    link = MavlinkLink(LinkConfig(url="udpin:127.0.0.1:14540"), clock=lambda: now[0])
+    m = mavlink.MAVLink(None, 1, 1)
+    offset = 100.0  # the companion clock at the autopilot's boot
+    rng = random.Random(3)
+
+    def attitude(k):
+        rate = 0.01 * k
+        return _frame(m.attitude_encode(20 * k, 0.0, 0.0, 0.0, rate, 0.0, 0.0))
+
+    for k in range(1, 51):  # one second of the stream, delays 1-3 ms
+        now[0] = offset + 0.02 * k + 0.001 + 0.002 * rng.random()
+        assert link._feed(attitude(k), datagram=True)
+        tel = link.telemetry
+        assert tel.rates_t <= now[0] and tel.body_rates[0] == pytest.approx(0.01 * k)
+    fastest = link.telemetry.rates_t - (offset + 1.0)
+    assert 0.001 <= fastest <= 0.003
+    now[0] = offset + 1.7 + 0.002  # held: 35 samples queued, all read now
+    times = []
+    for k in range(51, 86):
+        assert link._feed(attitude(k), datagram=True)
+        times.append(link.telemetry.rates_t)
+    expected = [offset + 0.02 * k + fastest for k in range(51, 86)]
+    # The offset may grow by the clocks' drift allowance over the 0.7 s held.
+    assert times == pytest.approx(expected, abs=BootClock.DRIFT * 0.7 + 1e-9)
+    assert now[0] - times[0] > 0.65  # the first of the burst is 0.68 s old, not 'now'

@@ -753,7 +753,11 @@ class MavlinkLink:
     def _on_attitude(self, msg, t: float) -> None:
         rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
         if self._vector_ok(rates):
-            self._update(t, body_rates=rates, rates_t=t)
+            # Timed by the autopilot's stamp, as the attitude: stamped at their arrival,
+            # the rates queued while this process was not scheduled (0.7 s of them after
+            # a stall) would reach the estimator as the vehicle's rates now.
+            self._update(t, body_rates=rates,
+                         rates_t=self._boot_clock.local(msg.time_boot_ms / 1000.0, t))
 
     def _on_attitude_quaternion(self, msg, t: float) -> None:
         q = (msg.q1, msg.q2, msg.q3, msg.q4)

@@ -159,7 +159,7 @@ class VehicleTelemetry:
     landed: bool = True
     mode_name: str = ""
     body_rates: Vec3 | None = None  # ATTITUDE rollspeed.. (rad/s, FRD)
-    rates_t: float = 0.0  # arrival time of those body rates (t is any message's)
+    rates_t: float = 0.0  # when the autopilot sampled those body rates (companion clock)
     q: Quat | None = None  # ATTITUDE_QUATERNION
     q_t: float = 0.0  # when the autopilot sampled that attitude (companion clock)
     accel_body: Vec3 | None = None  # HIGHRES_IMU specific force (m/s^2, FRD)
