@@ -33,7 +33,6 @@ from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-
 from companion.flight.autopilot import Flavour, flavour
 from companion.config import Config
 from companion.flight.core import FlightCore, limits_of

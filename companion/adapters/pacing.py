@@ -118,8 +118,7 @@ class TickPacer:
         clock, period, spin = self.clock, self.period, self.spin
         if self._next_tick is None:
             self._next_tick = clock()
-        passes = 0
-        last = clock()
+        passes, last = 0, -math.inf
         while True:
             now = clock()
             if now - last > period:
