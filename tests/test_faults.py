@@ -489,8 +489,12 @@ def test_dropped_frames_100ms_bursts_and_a_stalled_service_are_flown_through(tmp
     # offset that fits the 1 s before it best: the offset from the take-off drifts as a
     # busy plant falls behind real time (measured: 2 cm of error at 1.4 m/s, all of it
     # alignment), and the stall must not move the estimate off the truth.
-    before = (rec.t > rec.t[k] - 1.0) & (rec.t <= rec.t[k])
-    after = (rec.t > rec.t[k]) & (rec.t < rec.t[k + 1] + 1.0)
+    # Only ticks with a fresh pose (at most one frame dropped: two periods at 120 Hz
+    # plus delivery) are compared: a 100 ms burst's coasting grows the error to about
+    # 8 mm whichever window it falls in (measured), the stall's effect is on the fusion.
+    fresh = rec.est_age < 2 / 120 + 0.008
+    before = (rec.t > rec.t[k] - 1.0) & (rec.t <= rec.t[k]) & fresh
+    after = (rec.t > rec.t[k]) & (rec.t < rec.t[k + 1] + 1.0) & fresh
 
     def error(ticks, offset):
         return np.linalg.norm(rec.est_position[ticks] - np.column_stack(
