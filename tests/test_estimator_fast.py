@@ -356,3 +356,28 @@ def test_the_covariance_steps_once_over_thrust_changes_with_their_mean():
         p, v, qq = est._step(p, v, qq, w, f2, dt - dt / 3)
         assert (kf.p, kf.v, kf.q) == (p, v, qq)
 
+
+
+def test_the_compiled_steps_refuse_arrays_of_the_wrong_shape_and_a_singular_S():
+    """The compiled arithmetic reads raw buffers: a wrong size, an index beyond the
+    state, a non-contiguous array or a singular S is an error, not a read out of bounds
+    or a silent result; the same call with proper arrays works."""
+    from companion.flight import _kalman
+
+    P, F, Q, out = np.eye(12), np.eye(12), np.zeros((12, 12)), np.empty((12, 12))
+    R, z, S, K = np.eye(3) * 1e-4, np.array([0.01, 0.0, 0.0]), np.empty((3, 3)), np.empty((12, 3))
+    idx = bytes((9, 10, 11))
+    _kalman.predict(P, F, Q, out)
+    np.testing.assert_array_equal(out, P)
+    d2, dx = _kalman.update(P, idx, R, z, math.inf, out, S, K)
+    assert dx[9] == pytest.approx(0.01 / (1 + 1e-4)) and d2 == pytest.approx(1e-4 / (1 + 1e-4))
+    with pytest.raises(ValueError, match="doubles"):
+        _kalman.predict(P, F, np.zeros((12, 11)), out)
+    with pytest.raises(ValueError, match="doubles"):
+        _kalman.update(P, idx, np.eye(2), z, math.inf, out, S, K)
+    with pytest.raises(ValueError, match="beyond"):
+        _kalman.update(P, bytes((9, 10, 12)), R, z, math.inf, out, S, K)
+    with pytest.raises(ValueError, match="contiguous"):
+        _kalman.predict(np.eye(24)[::2, ::2], F, Q, out)
+    with pytest.raises(ArithmeticError, match="singular"):
+        _kalman.update(np.zeros((12, 12)), idx, np.zeros((3, 3)), z, math.inf, out, S, K)

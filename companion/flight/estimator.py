@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
-from scipy.linalg import lapack
 
+from companion.flight import _kalman
 from companion.flight.values import Estimate, Health, MocapPose
 from fields.flatness import G0
 
@@ -72,51 +72,37 @@ _FQ_CELLS = np.concatenate([_F_CELLS, 144 + _Q_CELLS])  # into F and Q stacked
 # a tuple of floats costs three times as much), then spread by one gather.
 _pack_FQ = struct.Struct(f"{len(_FQ_CELLS)}d").pack_into
 
-# LAPACK's Cholesky factorisation and solve in one call (dposv: dpotrf then dpotrs, as
-# behind scipy.linalg.cho_factor/cho_solve), without their per-call argument checks (at
-# 6x6 those cost ten times the factorisation).
-_posv = lapack.dposv
+_INF = math.inf
 # math's functions bound once: the per-tick float code calls them dozens of times.
 _sqrt, _cos, _sin, _atan2 = math.sqrt, math.cos, math.sin, math.atan2
 _isfinite = math.isfinite
 
 
 class _Selection:
-    """A measurement of states themselves: ``H = I[idx]`` and noise R, with the constant
-    arrays of its update built once. filterpy's Joseph form is one sandwich here:
-    ``(I - K H) P (I - K H)^T + K R K^T = B D B^T`` with ``B = [I - K H | K] =
-    B0 - K [H | -I]`` and ``D = diag(P, R)``."""
+    """A measurement of states themselves: ``H = I[idx]`` and noise R, with the buffers
+    its update writes (the innovation z, S and the gain K) allocated once."""
 
     def __init__(self, idx, R: np.ndarray) -> None:
         m = len(idx)
         self.idx = np.asarray(idx)
-        self.R = R
+        self.idx_bytes = bytes(idx)  # as the compiled update takes them
+        self.R = np.ascontiguousarray(R, dtype=float)
         self.H = np.eye(12)[self.idx]
-        self.B0 = np.hstack([np.eye(12), np.zeros((12, m))])
-        self.HI = np.hstack([self.H, -np.eye(m)])
-        self.D = np.zeros((12 + m, 12 + m))
-        self.D[12:, 12:] = R
-        self.D_P = self.D[:12, :12]  # P is copied here per update
-        # The right-hand sides of the update's one Cholesky solve, ``rhs = [(P H^T)^T | z]``
-        # (m x 13), stored as its transpose rhs_T (13 x m): P H^T is then a C-contiguous
-        # block of rows that one take fills, and rhs the Fortran-ordered array LAPACK
-        # reads without a copy.
-        self.rhs_T = np.zeros((13, m))
-        self.PHT, self.z = self.rhs_T[:12], self.rhs_T[12]
-        self.rhs = self.rhs_T.T
-        self._z_offset = 12 * m * 8  # bytes to z in rhs_T
+        self.z = np.zeros(m)
+        self.S = np.zeros((m, m))
+        self.K = np.zeros((12, m))
         self._pack_z = struct.Struct(f"{m}d").pack_into  # as _pack_FQ
 
     def set_innovation(self, *z: float) -> np.ndarray:
         """Write the innovation z (floats) where the update reads it; returns it."""
-        self._pack_z(self.rhs_T, self._z_offset, *z)
+        self._pack_z(self.z, 0, *z)
         return self.z
 
     def joseph(self, P: np.ndarray, K: np.ndarray) -> np.ndarray:
-        """``(I - K H) P (I - K H)^T + K R K^T``, for any gain K."""
-        B = self.B0 - K.dot(self.HI)  # [I - K H | K]
-        self.D_P[...] = P
-        return B.dot(self.D).dot(B.T)
+        """``(I - K H) P (I - K H)^T + K R K^T``, for any gain K (a new array)."""
+        out = np.empty((12, 12))
+        _kalman.joseph(P, self.idx_bytes, self.R, np.ascontiguousarray(K, dtype=float), out)
+        return out
 
 
 @dataclass(frozen=True)
@@ -155,12 +141,12 @@ class _EKF(ExtendedKalmanFilter):
     works on them, and numpy's per-call cost would dominate on 3-vectors. The error
     state ``x`` is zero outside an update (it is injected into the nominal and reset).
     :meth:`predict_covariance` and :meth:`update_selected` are filterpy's ``predict`` and
-    ``update`` for this filter, with their constant arrays built once: ``F`` and ``Q``
-    are written entry by entry into preallocated arrays, an update's ``S`` is solved by
-    Cholesky, and ``H`` (which only selects states) becomes indexing. They leave ``x``,
-    ``P``, ``F``, ``Q``, ``R``, ``S``, ``K`` and ``y`` as filterpy would (``y`` may be a
-    view of the measurement's innovation buffer, rewritten by its next update), but not
-    its prior/posterior snapshots. Both replace ``P`` by a new array, never write into
+    ``update`` for this filter, their arithmetic compiled (companion/flight/_kalman.c):
+    ``F`` and ``Q`` are written entry by entry into preallocated arrays, an update's
+    ``S`` is solved by Cholesky, and ``H`` (which only selects states) becomes indexing.
+    They leave ``x``, ``P``, ``F``, ``Q``, ``R``, ``S``, ``K`` and ``y`` as filterpy would
+    (``S``, ``K`` and ``y`` are the measurement's buffers, rewritten by its next update),
+    but not its prior/posterior snapshots. Both replace ``P`` by a new array, never write into
     it: :meth:`Estimator.estimate` keys a cached variance on the array.
     """
 
@@ -181,8 +167,8 @@ class _EKF(ExtendedKalmanFilter):
 
     def predict_covariance(self) -> None:
         """``P = F P F^T + Q`` (filterpy's predict; the error state is zero)."""
-        P = self.F.dot(self.P).dot(self._FT)
-        P += self.Q
+        P = np.empty((12, 12))
+        _kalman.predict(self.P, self.F, self.Q, P)
         self.P = P
 
     def update_selected(self, z: np.ndarray, m: _Selection, gate: float | None = None):
@@ -192,31 +178,19 @@ class _EKF(ExtendedKalmanFilter):
         Returns ``(d2, dx)``: with a gate, the innovation's squared Mahalanobis distance
         ``z^T S^-1 z`` (None without), and the error-state correction ``K z`` as a list,
         or None (and no change) when ``d2 > gate``. The gain and the distance come from
-        one Cholesky factor of S and one solve with both right-hand sides.
+        one factorisation of S (Cholesky; a general elimination if S is not positive
+        definite: a broken P) and one solve with both right-hand sides.
         """
-        P, idx, PHT = self.P, m.idx, m.PHT
-        P.take(idx, 1, PHT, "wrap")  # P H^T into its buffer (idx is valid: no bounds check)
         if z is not m.z:
             m.z[:] = z
-        S = PHT.take(idx, 0)
-        S += m.R  # H P H^T + R
-        # X = S^-1 rhs (a general solve if S is not positive definite: a broken P)
-        _, X, info = _posv(S, m.rhs)
-        if info != 0:
-            X = np.linalg.solve(S, m.rhs)
-        # z^T X = [(K z)^T | z^T S^-1 z] (K = P H^T S^-1): the correction and the gate's
-        # distance from one product.
-        dx = z.dot(X).tolist()
-        d2 = dx.pop()
-        if gate is None:
-            d2 = None
-        elif d2 > gate:
-            self.S = S
+        P = np.empty((12, 12))
+        d2, dx = _kalman.update(self.P, m.idx_bytes, m.R, m.z, _INF if gate is None else gate,
+                                P, m.S, m.K)
+        self.S = m.S
+        if dx is None:
             return d2, None
-        K = X[:, :12].T  # P H^T S^-1
-        self.P = m.joseph(P, K)
-        self.S, self.K, self.y = S, K, z
-        return d2, dx
+        self.P, self.K, self.y = P, m.K, m.z
+        return (None if gate is None else d2), dx
 
 
 class Estimator:
