@@ -352,9 +352,70 @@ def test_the_covariance_steps_once_over_thrust_changes_with_their_mean():
         assert close(kf.F, F) and close(kf.Q, Q)
         assert not close(kf.F, textbook_F_Q(params, q, np.array(w), f1, dt)[0])
         assert not close(kf.F, textbook_F_Q(params, q, np.array(w), f2, dt)[0])
-        p, v, qq = est._step(p, v, qq, w, f1, dt / 3)
-        p, v, qq = est._step(p, v, qq, w, f2, dt - dt / 3)
+        p, v, qq = est._propagate(p, v, qq, w, [(dt / 3, f1)])
+        p, v, qq = est._propagate(p, v, qq, w, [(dt - dt / 3, f2)])
         assert (kf.p, kf.v, kf.q) == (p, v, qq)
+
+
+def textbook_step(params, p, v, q, w, f, dt, drag, external, on_ground):
+    """One constant-thrust step of the motion model, in vectors: the thrust along body
+    z, the rotor drag on the velocity across it, the external horizontal acceleration;
+    the ground holds a vehicle whose thrust is below its weight, a lifting one rises
+    vertically; the attitude turns by the rates held over dt."""
+    b3 = quat_to_matrix(np.asarray(q))[:, 2]
+    v = np.asarray(v, dtype=float)
+    a = np.array([0.0, 0.0, params.g]) - f / params.mass * b3
+    a -= drag * (v - b3 * (b3 @ v))
+    a[:2] += external
+    if on_ground:
+        if a[2] >= 0.0:
+            v, a = np.zeros(3), np.zeros(3)
+        else:
+            a[:2] = 0.0
+    p = np.asarray(p) + v * dt + 0.5 * a * dt * dt
+    q = quat_multiply(np.asarray(q), axis_angle_to_quat(np.asarray(w) * dt))
+    return p, v + a * dt, q / np.linalg.norm(q)
+
+
+@pytest.mark.parametrize("on_ground", [False, True])
+def test_the_nominal_steps_through_each_piece_as_the_motion_model(on_ground):
+    """The compiled nominal propagation against the model written in vectors, piece by
+    piece, over random states, drags, winds and thrusts above and below the weight
+    (on the ground both the held and the lifting case); pieces of no length are skipped.
+    Fails with the drag, the wind or the ground's contact left out of the reference."""
+    rng = np.random.default_rng(21 + on_ground)
+    params = EstimatorParams()
+    held = lifting = 0
+    for _ in range(300):
+        est, q = _moving_filter(rng, params)
+        est.drag, est.external = rng.uniform(0.0, 0.6), tuple(rng.normal(0.0, 0.5, 2))
+        est.set_on_ground(on_ground)
+        kf = est.kf
+        pieces = [(float(rng.uniform(1e-4, 0.01)), float(rng.uniform(0.0, 16.0)))
+                  for _ in range(3)] + [(0.0, 99.0)]
+        p, v, qq = est._propagate(kf.p, kf.v, kf.q, kf.w, pieces)
+        rp, rv, rq = kf.p, kf.v, kf.q
+        for dt, f in pieces[:3]:
+            rp, rv, rq = textbook_step(params, rp, rv, rq, kf.w, f, dt, est.drag,
+                                       est.external, on_ground)
+            if on_ground:
+                held += bool(np.all(rv == 0.0))
+                lifting += bool(rv[2] < 0.0)
+        assert np.allclose(p, rp, rtol=0, atol=1e-12) and np.allclose(v, rv, rtol=0, atol=1e-12)
+        assert np.allclose(qq, rq, rtol=0, atol=1e-12)
+        assert all(type(x) is float for x in p + v + qq)
+        # The check can fail: the reference without the drag and the wind.
+        dp, dv, _ = textbook_step(params, kf.p, kf.v, kf.q, kf.w, pieces[0][1], pieces[0][0],
+                                  0.0, (0.0, 0.0), on_ground)
+        fp, fv, _ = est._propagate(kf.p, kf.v, kf.q, kf.w, pieces[:1])
+        assert not (np.allclose(fp, dp, rtol=0, atol=1e-12) and np.allclose(fv, dv, rtol=0, atol=1e-12)) \
+            or (on_ground and np.all(dv == 0.0))
+        if on_ground:  # and the reference without the ground's contact
+            ap, av, _ = textbook_step(params, kf.p, kf.v, kf.q, kf.w, pieces[0][1],
+                                      pieces[0][0], est.drag, est.external, False)
+            assert not (np.allclose(fp, ap, rtol=0, atol=1e-12) and np.allclose(fv, av, rtol=0, atol=1e-12))
+    if on_ground:
+        assert held > 50 and lifting > 50
 
 
 

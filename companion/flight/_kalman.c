@@ -1,4 +1,5 @@
-/* The estimator's covariance arithmetic (companion.flight.estimator), compiled.
+/* The estimator's arithmetic (companion.flight.estimator), compiled: the covariance
+ * prediction and update, and the nominal state's motion model.
  *
  * A pose's fusion is a 12x12 covariance prediction and a 6-D update; with numpy each
  * small product, take and LAPACK call costs its per-call overhead, which was most of
@@ -333,10 +334,172 @@ r_p:
     return result;
 }
 
+/* The entries of F and Q that change (estimator._predict_covariance): F = I + the
+ * transition's dt, thrust and rate terms, R = R(q) of the nominal; Q from white
+ * acceleration (qa) and rate change (qw) over dt. F's other entries stay I's, Q's 0. */
+static void
+model(double *F, double *Q, const double *q, const double *w, double c, double dt,
+      double qa, double qw)
+{
+    double q1 = q[1], q2 = q[2], q3 = q[3], q0 = q[0];
+    double c2 = c * 2;
+    double xx = q1 * q1, yy = q2 * q2, zz = q3 * q3;
+    double xy = q1 * q2, xz = q1 * q3, yz = q2 * q3;
+    double wx = q0 * q1, wy = q0 * q2, wz = q0 * q3;
+    double d2 = dt * dt / 2, d3 = pow(dt, 3.0) / 3;
+    double a3 = qa * d3, a2 = qa * d2, a1 = qa * dt;
+    double r3 = qw * d3, r2 = qw * d2, r1 = qw * dt;
+#define AT(M, i, j) M[(i) * N + (j)]
+    AT(F, 0, 3) = dt; AT(F, 1, 4) = dt; AT(F, 2, 5) = dt;
+    AT(F, 3, 6) = c2 * (xy - wz); AT(F, 4, 6) = c * (1 - 2 * (xx + zz));
+    AT(F, 5, 6) = c2 * (yz + wx);
+    AT(F, 3, 7) = -c * (1 - 2 * (yy + zz)); AT(F, 4, 7) = -c2 * (xy + wz);
+    AT(F, 5, 7) = -c2 * (xz - wy);
+    AT(F, 6, 7) = w[2] * dt; AT(F, 6, 8) = -w[1] * dt; AT(F, 7, 6) = -w[2] * dt;
+    AT(F, 7, 8) = w[0] * dt; AT(F, 8, 6) = w[1] * dt; AT(F, 8, 7) = -w[0] * dt;
+    AT(F, 6, 9) = dt; AT(F, 7, 10) = dt; AT(F, 8, 11) = dt;
+    for (int i = 0; i < 3; i++) {
+        AT(Q, i, i) = a3; AT(Q, i + 3, i + 3) = a1;
+        AT(Q, i + 6, i + 6) = r3; AT(Q, i + 9, i + 9) = r1;
+        AT(Q, i, i + 3) = a2; AT(Q, i + 3, i) = a2;
+        AT(Q, i + 6, i + 9) = r2; AT(Q, i + 9, i + 6) = r2;
+    }
+#undef AT
+}
+
+PyDoc_STRVAR(model_doc,
+"model(F, Q, q, w, c, dt, qa, qw): F's and Q's changing entries written for the\n"
+"attitude q (w, x, y, z), body rates w (rad/s), c = thrust / mass * dt, dt (s) and the\n"
+"noise densities qa (m^2/s^4/Hz) and qw (rad^2/s^4/Hz); the rest of F stays I's, of Q 0\n"
+"(estimator.Estimator._predict_covariance).");
+
+static PyObject *
+py_model(PyObject *self, PyObject *args)
+{
+    PyObject *Fo, *Qo;
+    Py_buffer bf, bq;
+    double q[4], w[3], c, dt, qa, qw;
+    if (!PyArg_ParseTuple(args, "OO(dddd)(ddd)dddd:model", &Fo, &Qo, &q[0], &q[1], &q[2],
+                          &q[3], &w[0], &w[1], &w[2], &c, &dt, &qa, &qw))
+        return NULL;
+    if (get(Fo, &bf, N * N, 1, "F") < 0)
+        return NULL;
+    if (get(Qo, &bq, N * N, 1, "Q") < 0) {
+        PyBuffer_Release(&bf);
+        return NULL;
+    }
+    model(bf.buf, bq.buf, q, w, c, dt, qa, qw);
+    PyBuffer_Release(&bq);
+    PyBuffer_Release(&bf);
+    Py_RETURN_NONE;
+}
+
+/* The nominal state's motion model (estimator.Estimator._step), one constant-thrust
+ * step of dt: p, v (NED), q (w, x, y, z, body-to-NED), w (rad/s, FRD) held. */
+typedef struct {
+    double mass, g, drag, ex, ey;
+    int on_ground;
+} motion;
+
+static void
+step(double *p, double *v, double *q, const double *w, double f, double dt, const motion *mo)
+{
+    double qw = q[0], qx = q[1], qy = q[2], qz = q[3];
+    double k = f / mo->mass;
+    double k2 = -k * 2;
+    /* b3 = R e3 = (2 s0, 2 s1, 1 - 2 s2): the thrust axis in NED. */
+    double s0 = qx * qz + qw * qy, s1 = qy * qz - qw * qx, s2 = qx * qx + qy * qy;
+    double a0 = k2 * s0, a1 = k2 * s1;
+    double a2 = mo->g - k * (1 - 2 * s2);
+    double c = mo->drag;
+    if (c > 0.0) {  /* - c (v - b3 (b3 . v)): the body x-y part of the velocity */
+        double b0 = 2 * s0, b1 = 2 * s1, b2 = 1 - 2 * s2;
+        double bv = b0 * v[0] + b1 * v[1] + b2 * v[2];
+        a0 -= c * (v[0] - b0 * bv);
+        a1 -= c * (v[1] - b1 * bv);
+        a2 -= c * (v[2] - b2 * bv);
+    }
+    a0 += mo->ex;
+    a1 += mo->ey;
+    if (mo->on_ground) {
+        if (a2 >= 0.0) {  /* the ground holds the vehicle: no fall, no slide */
+            v[0] = v[1] = v[2] = 0.0;
+            a0 = a1 = a2 = 0.0;
+        } else {
+            a0 = a1 = 0.0;  /* lifting off: vertical only */
+        }
+    }
+    double h = 0.5 * dt * dt;
+    p[0] = p[0] + v[0] * dt + a0 * h;
+    p[1] = p[1] + v[1] * dt + a1 * h;
+    p[2] = p[2] + v[2] * dt + a2 * h;
+    v[0] = v[0] + a0 * dt;
+    v[1] = v[1] + a1 * dt;
+    v[2] = v[2] + a2 * dt;
+    /* q (x) exp(w dt / 2), renormalised. */
+    double rx = w[0] * dt, ry = w[1] * dt, rz = w[2] * dt;
+    double ang = sqrt(rx * rx + ry * ry + rz * rz), cs, sn;
+    if (ang > 1e-12) {
+        cs = cos(ang / 2);
+        sn = sin(ang / 2) / ang;
+    } else {
+        cs = 1.0;
+        sn = 0.5;
+    }
+    double dx = rx * sn, dy = ry * sn, dz = rz * sn;
+    double nw = qw * cs - qx * dx - qy * dy - qz * dz;
+    double nx = qw * dx + qx * cs + qy * dz - qz * dy;
+    double ny = qw * dy - qx * dz + qy * cs + qz * dx;
+    double nz = qw * dz + qx * dy - qy * dx + qz * cs;
+    double n = sqrt(nw * nw + nx * nx + ny * ny + nz * nz);
+    q[0] = nw / n;
+    q[1] = nx / n;
+    q[2] = ny / n;
+    q[3] = nz / n;
+}
+
+PyDoc_STRVAR(propagate_doc,
+"propagate(p, v, q, w, segments, mass, g, drag, ex, ey, on_ground) -> (p, v, q)\n\n"
+"The nominal state stepped through segments, a sequence of (dt, thrust) pieces of\n"
+"constant thrust (N), those of dt <= 0 skipped: the motion model of\n"
+"estimator.Estimator (thrust along body z, rotor drag, the external horizontal\n"
+"acceleration ex, ey, the ground's contact), the body rates w held.");
+
+static PyObject *
+py_propagate(PyObject *self, PyObject *args)
+{
+    double p[3], v[3], q[4], w[3];
+    PyObject *segments;
+    motion mo;
+    if (!PyArg_ParseTuple(args, "(ddd)(ddd)(dddd)(ddd)Odddddp:propagate", &p[0], &p[1], &p[2],
+                          &v[0], &v[1], &v[2], &q[0], &q[1], &q[2], &q[3], &w[0], &w[1],
+                          &w[2], &segments, &mo.mass, &mo.g, &mo.drag, &mo.ex, &mo.ey,
+                          &mo.on_ground))
+        return NULL;
+    PyObject *seq = PySequence_Fast(segments, "segments: a sequence of (dt, thrust)");
+    if (seq == NULL)
+        return NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(seq);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double dt, f;
+        if (!PyArg_ParseTuple(PySequence_Fast_GET_ITEM(seq, i), "dd", &dt, &f)) {
+            Py_DECREF(seq);
+            return NULL;
+        }
+        if (dt > 0)
+            step(p, v, q, w, f, dt, &mo);
+    }
+    Py_DECREF(seq);
+    return Py_BuildValue("((ddd)(ddd)(dddd))", p[0], p[1], p[2], v[0], v[1], v[2], q[0], q[1],
+                         q[2], q[3]);
+}
+
 static PyMethodDef methods[] = {
     {"predict", py_predict, METH_VARARGS, predict_doc},
     {"joseph", py_joseph, METH_VARARGS, joseph_doc},
     {"update", py_update, METH_VARARGS, update_doc},
+    {"model", py_model, METH_VARARGS, model_doc},
+    {"propagate", py_propagate, METH_VARARGS, propagate_doc},
     {NULL, NULL, 0, NULL},
 };
 

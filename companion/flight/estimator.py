@@ -48,30 +48,6 @@ _H_POSE = np.eye(12)[list(_POSE_IDX)]
 _H_RATE = np.eye(12)[list(_RATE_IDX)]
 
 
-def _flat(*cells) -> np.ndarray:
-    """Row-major flat indices of (row, column) cells of a 12x12 array."""
-    return np.array([12 * i + j for i, j in cells])
-
-
-# The entries of F that change with dt, thrust, attitude and rates (all others are the
-# identity's), in the order _predict_covariance packs them: dp/dv = dt I; dv/dtheta =
-# (f/m) R hat(e3) dt, whose columns are R[:, 1], -R[:, 0] and 0; dtheta/dtheta =
-# I - hat(w) dt; dtheta/dw = dt I.
-_F_CELLS = _flat((0, 3), (1, 4), (2, 5),
-                 (3, 6), (4, 6), (5, 6), (3, 7), (4, 7), (5, 7),
-                 (6, 7), (6, 8), (7, 6), (7, 8), (8, 6), (8, 7),
-                 (6, 9), (7, 10), (8, 11))
-# Process noise: position/velocity from white acceleration, attitude/rate from white
-# rate change; the nonzero entries of Q, in the order _predict_covariance packs them (the
-# diagonal of p, v, attitude, rate, then the p-v and attitude-rate cross terms).
-_Q_CELLS = _flat(*[(i, i) for i in range(12)],
-                 *[(i, i + 3) for i in (0, 1, 2)], *[(i + 3, i) for i in (0, 1, 2)],
-                 *[(i, i + 3) for i in (6, 7, 8)], *[(i + 3, i) for i in (6, 7, 8)])
-_FQ_CELLS = np.concatenate([_F_CELLS, 144 + _Q_CELLS])  # into F and Q stacked
-# F's and Q's entries, packed as doubles into a preallocated array (numpy's conversion of
-# a tuple of floats costs three times as much), then spread by one gather.
-_pack_FQ = struct.Struct(f"{len(_FQ_CELLS)}d").pack_into
-
 _INF = math.inf
 # math's functions bound once: the per-tick float code calls them dozens of times.
 _sqrt, _cos, _sin, _atan2 = math.sqrt, math.cos, math.sin, math.atan2
@@ -91,7 +67,9 @@ class _Selection:
         self.z = np.zeros(m)
         self.S = np.zeros((m, m))
         self.K = np.zeros((12, m))
-        self._pack_z = struct.Struct(f"{m}d").pack_into  # as _pack_FQ
+        # Packed as doubles into the buffer: numpy's conversion of a tuple of floats
+        # costs three times as much.
+        self._pack_z = struct.Struct(f"{m}d").pack_into
 
     def set_innovation(self, *z: float) -> np.ndarray:
         """Write the innovation z (floats) where the update reads it; returns it."""
@@ -158,12 +136,8 @@ class _EKF(ExtendedKalmanFilter):
         self.w = (0.0, 0.0, 0.0)
         if R is not None:
             self.R = R  # the pose noise, built once
-        FQ = np.zeros((2, 12, 12))
-        self.F, self.Q = FQ[0], FQ[1]  # written in place, both with one gather
-        self.F[:] = np.eye(12)
-        self._FT = self.F.T
-        self._FQ_flat = FQ.reshape(-1)
-        self._FQ_values = np.empty(len(_FQ_CELLS))  # packed, then spread into F and Q
+        # Written in place by Estimator._predict_covariance: only the entries that change.
+        self.F, self.Q = np.eye(12), np.zeros((12, 12))
 
     def predict_covariance(self) -> None:
         """``P = F P F^T + Q`` (filterpy's predict; the error state is zero)."""
@@ -387,10 +361,7 @@ class Estimator:
         w = self._rates[-1][1] if self._rates else kf.w
         t0 = self.t
         if t > t0:
-            step = self._step
-            for dt, f in self._segments(t0, t):
-                if dt > 0:
-                    p, v, q = step(p, v, q, w, f, dt)
+            p, v, q = self._propagate(p, v, q, w, self._segments(t0, t))
         age = t - self.last_pose_t
         P = kf.P
         if P is not self._var_of:  # P is replaced, never changed in place, by the filter
@@ -438,55 +409,17 @@ class Estimator:
         out.append((t1 - a, f))
         return out
 
-    def _step(self, p, v, q, w, f: float, dt: float) -> tuple:
-        """One constant-thrust step of the nominal state, on plain float tuples (the
-        per-tick prediction; numpy's per-call cost would dominate on 3-vectors)."""
-        qw, qx, qy, qz = q
-        k = f / self._mass
-        k2 = -k * 2
-        # b3 = R e3 = (2 s0, 2 s1, 1 - 2 s2): the thrust axis in NED.
-        s0, s1, s2 = qx * qz + qw * qy, qy * qz - qw * qx, qx * qx + qy * qy
-        a0, a1 = k2 * s0, k2 * s1
-        a2 = self._g - k * (1 - 2 * s2)
-        c = self._drag
-        if c > 0.0:  # - c (v - b3 (b3 . v)): the body x-y part of the velocity
-            b0, b1, b2 = 2 * s0, 2 * s1, 1 - 2 * s2
-            v0, v1, v2 = v
-            bv = b0 * v0 + b1 * v1 + b2 * v2
-            a0 -= c * (v0 - b0 * bv)
-            a1 -= c * (v1 - b1 * bv)
-            a2 -= c * (v2 - b2 * bv)
-        e = self._external
-        a0 += e[0]
-        a1 += e[1]
-        if self.on_ground:
-            if a2 >= 0.0:
-                # Thrust below the weight on the ground: the contact holds the vehicle
-                # (normal force and friction), no fall, no slide; a wrong position is the
-                # poses' to fix.
-                v, a0, a1, a2 = (0.0, 0.0, 0.0), 0.0, 0.0, 0.0
-            else:
-                a0, a1 = 0.0, 0.0  # lifting off: vertical only until it leaves the ground
-        h = 0.5 * dt * dt
-        p0, p1, p2 = p
-        v0, v1, v2 = v
-        p = (p0 + v0 * dt + a0 * h, p1 + v1 * dt + a1 * h, p2 + v2 * dt + a2 * h)
-        v = (v0 + a0 * dt, v1 + a1 * dt, v2 + a2 * dt)
-        # q (x) exp(w dt / 2), renormalised.
-        wx, wy, wz = w
-        rx, ry, rz = wx * dt, wy * dt, wz * dt
-        ang = _sqrt(rx * rx + ry * ry + rz * rz)
-        if ang > 1e-12:
-            c, sn = _cos(ang / 2), _sin(ang / 2) / ang
-        else:
-            c, sn = 1.0, 0.5
-        dx, dy, dz = rx * sn, ry * sn, rz * sn
-        nw = qw * c - qx * dx - qy * dy - qz * dz
-        nx = qw * dx + qx * c + qy * dz - qz * dy
-        ny = qw * dy - qx * dz + qy * c + qz * dx
-        nz = qw * dz + qx * dy - qy * dx + qz * c
-        n = _sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
-        return p, v, (nw / n, nx / n, ny / n, nz / n)
+    def _propagate(self, p, v, q, w, segments) -> tuple:
+        """The nominal state (p, v, q; body rates w held) stepped through the
+        (dt, thrust) pieces of constant thrust: ``p' = v``, ``v' = g e3 - (f/m) R(q) e3``
+        less the rotor drag on the body x-y velocity, plus the external horizontal
+        acceleration; on the ground, thrust below the weight neither sinks nor slides
+        the vehicle (the contact holds it; a wrong position is the poses' to fix) and
+        lifting off is vertical only; ``q' = q (x) [0, w]/2`` exactly over each piece.
+        Compiled (_kalman.c): it runs several times a tick."""
+        ex, ey = self._external
+        return _kalman.propagate(p, v, q, w, segments, self._mass, self._g, self._drag,
+                                 ex, ey, self.on_ground)
 
     def _predict_to(self, t: float) -> None:
         """Advance the filter to time t: the nominal by constant-thrust steps, the
@@ -505,40 +438,19 @@ class Estimator:
             for dt, f in segments:
                 impulse += f * dt
             self._predict_covariance(kf, T, impulse / T)
-            p, v, q, w, step = kf.p, kf.v, kf.q, kf.w, self._step
-            for dt, f in segments:
-                if dt > 0:
-                    p, v, q = step(p, v, q, w, f, dt)
-            kf.p, kf.v, kf.q = p, v, q
+            kf.p, kf.v, kf.q = self._propagate(kf.p, kf.v, kf.q, kf.w, segments)
             self.t = t
         log = self._thrust_log
         while len(log) > 1 and log[1][0] <= self.t:
             self.thrust_n = log.popleft()[1]
 
     def _predict_covariance(self, kf: _EKF, dt: float, f: float) -> None:
-        """The covariance over dt under thrust f: ``P = F P F^T + Q``. F = I + the entries
-        of _F_CELLS, with R = R(q) of the nominal now; white acceleration / rate-change
-        noise integrated over dt in Q (position and attitude pick up the dt^3/3 terms)."""
-        q0, q1, q2, q3 = kf.q
-        w0, w1, w2 = kf.w
-        c = f / self._mass * dt
-        c2 = c * 2
-        xx, yy, zz = q1 * q1, q2 * q2, q3 * q3
-        xy, xz, yz = q1 * q2, q1 * q3, q2 * q3
-        wx, wy, wz = q0 * q1, q0 * q2, q0 * q3
-        d2, d3 = dt * dt / 2, dt ** 3 / 3
-        a3, a2, a1 = self._qa * d3, self._qa * d2, self._qa * dt
-        r3, r2, r1 = self._qw * d3, self._qw * d2, self._qw * dt
-        u = kf._FQ_values
-        _pack_FQ(u, 0,
-                 dt, dt, dt,
-                 c2 * (xy - wz), c * (1 - 2 * (xx + zz)), c2 * (yz + wx),
-                 -c * (1 - 2 * (yy + zz)), -c2 * (xy + wz), -c2 * (xz - wy),
-                 w2 * dt, -w1 * dt, -w2 * dt, w0 * dt, w1 * dt, -w0 * dt,
-                 dt, dt, dt,
-                 a3, a3, a3, a1, a1, a1, r3, r3, r3, r1, r1, r1,
-                 a2, a2, a2, a2, a2, a2, r2, r2, r2, r2, r2, r2)
-        kf._FQ_flat[_FQ_CELLS] = u
+        """The covariance over dt under thrust f: ``P = F P F^T + Q``. F = I + dp/dv = dt I,
+        dv/dtheta = (f/m) R hat(e3) dt (columns R[:, 1], -R[:, 0] and 0), dtheta/dtheta =
+        I - hat(w) dt and dtheta/dw = dt I, with R = R(q) of the nominal now; white
+        acceleration / rate-change noise integrated over dt in Q (position and attitude
+        pick up the dt^3/3 terms, the cross terms dt^2/2)."""
+        _kalman.model(kf.F, kf.Q, kf.q, kf.w, f / self._mass * dt, dt, self._qa, self._qw)
         kf.predict_covariance()  # P = F P F^T + Q (the error state stays zero)
 
     def _inject(self, dx: list) -> None:
