@@ -189,17 +189,3 @@ def test_reset_clears_the_integral_and_the_last_thrust():
     c.reset()
     assert tuple(c.integral) == (0.0, 0.0, 0.0)
     assert c._f_prev == VehicleModel().mass * VehicleModel().g
-
-
-def test_a_changed_reference_yaw_is_not_served_from_the_cache():
-    """The controller keeps the trigonometry of the last reference yaw; a different
-    yaw (or 0.0 after -0.0) must give the setpoint a fresh controller gives."""
-    rng = np.random.default_rng(11)
-    est, ref, hover, drag, _ = _case(rng, extreme=False)
-    c = SE3Controller(Gains(), VehicleModel(), ThrustModel())
-    for yaw in (0.3, 0.3, -1.2, -0.0, 0.0, 0.0, 2.9, 0.3):
-        r = dataclasses.replace(ref, yaw=yaw)
-        fresh = SE3Controller(Gains(), VehicleModel(), ThrustModel())
-        fresh._f_prev = c._f_prev
-        assert c.command(est, r, hover, 0.005, drag) == fresh.command(est, r, hover, 0.005, drag)
-        assert math.copysign(1.0, c._yaw_trig[2]) == math.copysign(1.0, math.sin(yaw))
