@@ -6,7 +6,6 @@ the integral on, the controller's state (integral, last thrust) carried from upd
 update."""
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 
