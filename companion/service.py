@@ -632,8 +632,8 @@ class CompanionService:
         self._state_seq += 1
         return VehicleState(self.cfg.vehicle.id, tick.t, e.position, e.velocity, e.q,
                             tick.mode.value, tick.field_version, e.health.value,
-                            self.link.telemetry.heartbeat_age, seq=self._state_seq,
-                            model=self.core.model_summary())
+                            self.link.telemetry.heartbeat_age, stamp=time.time(),
+                            seq=self._state_seq, model=self.core.model_summary())
 
     def _boot_ms(self, t: float) -> int:
         return int((t - self._boot) * 1000) & 0xFFFFFFFF

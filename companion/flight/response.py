@@ -178,6 +178,7 @@ class ResponseFit:
         self.priors = priors
         self._fits = [_Axis(p, self._sigma, self._noise) for p in priors]
         self.samples = 0
+        self._models: tuple | None = None  # built from the fits until they learn again
         self.settled = [False] * n
         self._checked = [math.inf] * n  # each axis's lag at the last settling check
         self._next_check = SETTLED_SAMPLES
@@ -236,12 +237,21 @@ class ResponseFit:
         learnt = False
         for fit, c, y0, y1 in zip(self._fits, ci, prev[1], y):
             learnt |= fit.step(step, c / dt, 0.5 * (y0 + y1), start, warm, lam, self._excitation)
-        self.samples += learnt
+        if learnt:
+            self.samples += 1
+            self._models = None
         return learnt
 
     # -- outputs -----------------------------------------------------------------------
     @property
     def models(self) -> tuple:
+        """One AxisModel per axis. Asked for several times per learnt sample (the lead,
+        the settling check): built once per sample learnt."""
+        if self._models is None:
+            self._models = self._build_models()
+        return self._models
+
+    def _build_models(self) -> tuple:
         return tuple(AxisModel(name, f.theta[0], f.theta[1], f.theta[2], math.sqrt(f.res2),
                                self._noise * math.sqrt(f.var_g1()), self.samples, self.bounds)
                      for name, f in zip(self.axes, self._fits))

@@ -61,8 +61,11 @@ def measure_tick(seconds: float) -> dict:
     flavour = sim.flavour
     tick_us, pose_us, modes = [], [], set()
     tick, on_pose, perf = core.tick, core.on_pose, time.perf_counter
+    idle = [0.0]  # s slept before each timed call
 
     def timed_tick(t):
+        if idle[0]:
+            time.sleep(idle[0])
         a = perf()
         out = tick(t)
         mask, q, rates, thrust = flavour.wire(out.setpoint, out.log.estimate.q)
@@ -72,6 +75,8 @@ def measure_tick(seconds: float) -> dict:
         return out
 
     def timed_pose(pose):
+        if idle[0]:
+            time.sleep(idle[0])
         a = perf()
         v = on_pose(pose)
         pose_us.append((perf() - a) * 1e6)
@@ -79,10 +84,23 @@ def measure_tick(seconds: float) -> dict:
 
     core.tick, core.on_pose = timed_tick, timed_pose
     sim.run(seconds)
+    out = {"ticks": len(tick_us), "tick_median_us": statistics.median(tick_us),
+           "tick_p99_us": _pct(tick_us, 99), "tick_max_us": max(tick_us),
+           "pose_median_us": statistics.median(pose_us), "pose_p99_us": _pct(pose_us, 99)}
+    # As in flight: the service sleeps between ticks, and the code and data a tick uses
+    # are no longer in the caches when it wakes (measured here: 2-3 times the back to
+    # back time for the Python of a tick). Each call after a sleep of about the idle
+    # between two ticks at 200 Hz.
+    tick_us.clear()
+    pose_us.clear()
+    idle[0] = FLIGHT_IDLE_S
+    sim.run(min(seconds, 5.0))
     assert modes == {FlightMode.FOLLOW}, modes
-    return {"ticks": len(tick_us), "tick_median_us": statistics.median(tick_us),
-            "tick_p99_us": _pct(tick_us, 99), "tick_max_us": max(tick_us),
-            "pose_median_us": statistics.median(pose_us), "pose_p99_us": _pct(pose_us, 99)}
+    return {**out, "flight_tick_median_us": statistics.median(tick_us),
+            "flight_pose_median_us": statistics.median(pose_us)}
+
+
+FLIGHT_IDLE_S = 0.004  # s: 200 Hz ticks less a tick's work
 
 
 def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
@@ -246,7 +264,9 @@ def format_table(f: dict) -> str:
             f"    p99    {f['tick_p99_us']:7.1f} us   (goal <= {g['tick_p99_us']:.0f})",
             f"    max    {f['tick_max_us']:7.1f} us",
             f"  mocap pose fused: median {f['pose_median_us']:.1f} us (goal <= {g['pose_median_us']:.0f}), "
-            f"p99 {f['pose_p99_us']:.1f} us"])
+            f"p99 {f['pose_p99_us']:.1f} us",
+            f"  as in flight, each after {FLIGHT_IDLE_S * 1e3:.0f} ms asleep: tick median "
+            f"{f['flight_tick_median_us']:.1f} us, pose fused median {f['flight_pose_median_us']:.1f} us"])
     return "\n".join([
         "companion loop over UDP" + (" (quick)" if f["quick"] else ""),
         f"  {f['rate_hz']:.0f} Hz for {f['follow_s']:.0f} s following the limit cycle: "
