@@ -420,9 +420,9 @@ def test_the_nominal_steps_through_each_piece_as_the_motion_model(on_ground):
 
 
 def test_the_compiled_steps_refuse_arrays_of_the_wrong_shape_and_a_singular_S():
-    """The compiled arithmetic reads raw buffers: a wrong size, an index beyond the
-    state, a non-contiguous array or a singular S is an error, not a read out of bounds
-    or a silent result; the same call with proper arrays works."""
+    """The compiled arithmetic reads raw buffers: a wrong size or type, an index beyond
+    the state, a non-contiguous array or a singular S is an error, not a read out of
+    bounds or a silent result; the same call with proper arrays works."""
     from companion.flight import _kalman
 
     P, F, Q, out = np.eye(12), np.eye(12), np.zeros((12, 12)), np.empty((12, 12))
@@ -438,6 +438,8 @@ def test_the_compiled_steps_refuse_arrays_of_the_wrong_shape_and_a_singular_S():
         _kalman.update(P, idx, np.eye(2), z, math.inf, out, S, K)
     with pytest.raises(ValueError, match="beyond"):
         _kalman.update(P, bytes((9, 10, 12)), R, z, math.inf, out, S, K)
+    with pytest.raises(TypeError, match="float64"):
+        _kalman.predict(P, F, np.zeros((12, 12), dtype=np.int64), out)
     with pytest.raises(ValueError, match="contiguous"):
         _kalman.predict(np.eye(24)[::2, ::2], F, Q, out)
     with pytest.raises(ArithmeticError, match="singular"):

@@ -21,9 +21,17 @@
 static int
 get(PyObject *obj, Py_buffer *view, Py_ssize_t doubles, int writable, const char *what)
 {
-    if (PyObject_GetBuffer(obj, view, writable ? PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS
-                                               : PyBUF_C_CONTIGUOUS) < 0)
+    if (PyObject_GetBuffer(obj, view, PyBUF_FORMAT | (writable ? PyBUF_WRITABLE | PyBUF_C_CONTIGUOUS
+                                                               : PyBUF_C_CONTIGUOUS)) < 0)
         return -1;
+    const char *f = view->format ? view->format : "B";
+    if (*f == '<' || *f == '=' || *f == '@')
+        f++;
+    if (strcmp(f, "d") != 0) {
+        PyErr_Format(PyExc_TypeError, "%s: float64 values, not format '%s'", what, view->format);
+        PyBuffer_Release(view);
+        return -1;
+    }
     if (view->len != doubles * (Py_ssize_t)sizeof(double)) {
         PyErr_Format(PyExc_ValueError, "%s: %zd bytes, not %zd doubles", what, view->len,
                      doubles);
