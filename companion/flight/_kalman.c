@@ -2,8 +2,9 @@
  * prediction and update, and the nominal state's motion model.
  *
  * A pose's fusion is a 12x12 covariance prediction and a 6-D update; with numpy each
- * small product, take and LAPACK call costs its per-call overhead, which was most of
- * the fusion (measured: 85 us a pose, 60 of them in these steps). The same arithmetic
+ * small product, take and LAPACK call costs its per-call overhead (measured after 4 ms
+ * asleep, as between ticks: 109 of a pose's 285 us in these steps; the pose 88 us with
+ * them here, the nominal's motion model in Python still). The same arithmetic
  * here is plain loops over arrays the caller owns (C-ordered float64, read through the
  * buffer protocol, so this module needs no numpy headers). Names as in filterpy: P the
  * covariance (12x12), F, Q the transition and process noise, a measurement of the
@@ -402,7 +403,7 @@ py_model(PyObject *self, PyObject *args)
     Py_RETURN_NONE;
 }
 
-/* The nominal state's motion model (estimator.Estimator._step), one constant-thrust
+/* The nominal state's motion model (estimator.Estimator._propagate), one constant-thrust
  * step of dt: p, v (NED), q (w, x, y, z, body-to-NED), w (rad/s, FRD) held. */
 typedef struct {
     double mass, g, drag, ex, ey;

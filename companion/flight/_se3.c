@@ -1,9 +1,11 @@
 /* The SE(3) controller's per-tick law (companion.flight.control, steps 1-5 of its
  * docstring), compiled: it runs every control tick, and as Python floats it was the
- * largest part of a tick (measured: 32 us of 82 back to back, 43-84 us after the idle
- * between ticks). The arithmetic is the Python it replaces, operation for operation
- * (built without fused multiply-adds, so the results are the same floats); the law's
- * constants come packed in a bytes object the controller rebuilds when they change.
+ * largest part of a tick (measured: 32 of a tick's 105 us back to back, 43-84 of
+ * 129-295 us after 4 ms asleep, as between ticks). The arithmetic is the Python it
+ * replaces, operation for operation, built without fused multiply-adds: the same
+ * floats, but where C's hypot rounds otherwise than Python's math.hypot (measured: 49
+ * of 7200 random cases differ, by 8e-15 at most). The law's constants come packed in a
+ * bytes object the controller rebuilds when they change.
  * Frames: NED, body FRD; quaternions (w, x, y, z), body to NED; SI units.
  */
 #define PY_SSIZE_T_CLEAN
