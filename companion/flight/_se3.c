@@ -127,8 +127,9 @@ control(PyObject *self, PyObject *args)
     }
     if (L.integrate != 0.0) {
         double lim = L.integral_limit;
+        const double ex[3] = {ex0, ex1, ex2};
         for (int i = 0; i < 3; i++)
-            integral[i] = hi(lo(integral[i] + (i == 0 ? ex0 : i == 1 ? ex1 : ex2) * dt, -1e3), 1e3);
+            integral[i] = hi(lo(integral[i] + ex[i] * dt, -1e3), 1e3);
         a0 -= hi(lo(L.ki[0] * integral[0], -lim), lim);
         a1 -= hi(lo(L.ki[1] * integral[1], -lim), lim);
         a2 -= hi(lo(L.ki[2] * integral[2], -lim), lim);
