@@ -55,6 +55,7 @@ class VehicleConfig:
 @dataclass(frozen=True)
 class ControlConfig:
     rate_hz: float = opt(200.0, "Hz", "control loop / SET_ATTITUDE_TARGET rate: a timer tick whenever no mocap pose started one for 1/rate_hz s", gt=0, le=1000)
+    realtime_priority: int = opt(40, "", "SCHED_FIFO priority of the control loop's thread while it flies (1-99; 0: the normal scheduler): ticks start on time on a busy host. Needs CAP_SYS_NICE or LimitRTPRIO= in the unit; refused, the loop runs under the normal scheduler with a warning", ge=0, le=99)
     spin_ms: float = opt(0.0, "ms", "before each tick, poll instead of sleeping for this long (0: none; the service's event loop sleeps to the microsecond, companion.service.event_loop)", ge=0, le=5)
     form: str = opt("attitude", "", "setpoint form: attitude (q + thrust [+ rates]) or rates (body rates + thrust)",
                     choices=("attitude", "rates"))

@@ -40,7 +40,7 @@ from companion.flight.guidance import FieldGuidance
 from companion.adapters.flightlog import STOPPED
 from companion.flight.supervisor import FLYING, Action
 from companion.flight.values import Health, MocapPose, Transition
-from companion.adapters.pacing import LoopStats, TickPacer
+from companion.adapters.pacing import LoopStats, TickPacer, realtime
 from fields.certification import Box, certify
 from fields.field import Field
 from fields.flatness import YawMode
@@ -379,8 +379,13 @@ class CompanionService:
         gc.freeze()
         gc.set_threshold(20000, 20, 20)
         try:
-            await self._loop(stop)
-            code = await self._orderly_stop() if self.core.supervisor.mode in FLYING else 0
+            priority = self.cfg.control.realtime_priority
+            with realtime(priority) as (granted, how):
+                (log.warning if priority and not granted else log.info)("control loop: %s", how)
+                self.flightlog.event(self.clock(), "scheduler", f"control loop: {how}",
+                                     realtime=granted)
+                await self._loop(stop)
+                code = await self._orderly_stop() if self.core.supervisor.mode in FLYING else 0
         finally:
             await self._close()
         return code

@@ -62,6 +62,10 @@ def test_demo_flight_over_loopback(tmp_path, autopilot):
     assert {"follow", "land", "disarmed"} <= set(rec.mode)
     assert set(rec.field_version) == {1, 2}
     assert any(e.kind == "field_rejected" for e in rec.events)
+    # The control loop's scheduler is on record, as the host allowed it (pacing.realtime).
+    (sched,) = [e for e in rec.events if e.kind == "scheduler"]
+    assert sched.fields["realtime"] in (True, False)
+    assert (sched.text == "control loop: SCHED_FIFO priority 40") is sched.fields["realtime"]
     # What it identified of the autopilot: both tilt axes of the attitude response
     # settled, each tick's lead within its bounds, and what limits tracking reported.
     settled = {e.fields["axis"] for e in rec.events if e.kind == "response"}

@@ -102,3 +102,78 @@ def test_the_first_tick_after_the_loop_was_held_has_read_the_frames_queued_meanw
           f"frame {newest} the newest at the first tick after")
     assert gap >= STALL
     assert newest >= sent
+
+
+# What `realtime` does, in a child process of its own, so that neither its scheduling nor
+# the privileges it drops reach the test process. A thread without CAP_SYS_NICE may
+# lower its policy and set SCHED_RESET_ON_FORK, never clear that flag: as under systemd,
+# where LimitRTPRIO= lets the service raise its thread and no capability is left to it.
+# "before": the child gives up root (CAP_SYS_NICE) and its RLIMIT_RTPRIO before asking;
+# "inside": it asks as root, and gives them up while under SCHED_FIFO.
+_SCHED_CHILD = """
+import json, os, resource, sys, threading
+from companion.adapters.pacing import realtime
+drop, priority = sys.argv[1], int(sys.argv[2])
+def unprivileged():
+    resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))
+    if os.getuid() == 0:
+        os.setuid(65534)
+flag = os.SCHED_RESET_ON_FORK
+policy = lambda: os.sched_getscheduler(0) & ~flag
+if drop == "before":
+    unprivileged()
+out = {"before": policy()}
+with realtime(priority) as (granted, how):
+    out.update(granted=granted, how=how, inside=policy(), prio=os.sched_getparam(0).sched_priority)
+    seen = []
+    t = threading.Thread(target=lambda: seen.append(policy()))
+    t.start(); t.join()
+    out["thread"] = seen[0]
+    pid = os.fork()
+    if pid == 0:
+        os._exit(policy())
+    out["child"] = os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1])
+    if drop == "inside":
+        unprivileged()
+out["after"] = policy()
+print(json.dumps(out))
+"""
+
+
+def _sched_child(drop: str, priority: int) -> dict:
+    import json
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, "-c", _SCHED_CHILD, drop, str(priority)],
+                       capture_output=True, text=True, timeout=30)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout)
+
+
+def test_realtime_raises_only_the_calling_thread_and_restores_it_unprivileged():
+    import os
+    out = _sched_child("inside", priority=40)
+    assert out["granted"] and out["how"] == "SCHED_FIFO priority 40", out
+    assert (out["before"], out["inside"], out["prio"]) == (os.SCHED_OTHER, os.SCHED_FIFO, 40)
+    # What the thread starts runs under the normal scheduler: a thread, and a process.
+    assert out["thread"] == os.SCHED_OTHER and out["child"] == os.SCHED_OTHER, out
+    assert out["after"] == os.SCHED_OTHER
+
+
+def test_realtime_refused_leaves_the_thread_as_it_was_and_says_why():
+    import os
+    out = _sched_child("before", priority=40)
+    assert not out["granted"], out
+    assert out["how"].startswith("normal scheduler: SCHED_FIFO 40 refused"), out
+    assert "LimitRTPRIO=40" in out["how"]
+    assert out["before"] == out["inside"] == out["after"] == os.SCHED_OTHER
+    assert out["thread"] == out["child"] == os.SCHED_OTHER
+
+
+def test_realtime_priority_zero_asks_for_nothing():
+    import os
+    from companion.adapters.pacing import realtime
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    with realtime(0) as (granted, how):
+        assert not granted and how.startswith("normal scheduler")
+        assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before

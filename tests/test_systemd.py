@@ -132,26 +132,23 @@ def test_verify_catches_a_broken_unit(mutation, tmp_path):
     assert problems, f"{mutation[1]!r} went unnoticed"
 
 
-REALTIME_DROPIN = """\
-[Service]
-CPUSchedulingPolicy=fifo
-CPUSchedulingPriority=20
-CPUSchedulingResetOnFork=yes
-"""
-
-
-def test_realtime_dropin_verifies_and_is_documented(tmp_path):
-    """The real-time drop-in shown in the unit's comments and in README.md."""
+def test_the_unit_lets_the_control_thread_take_its_realtime_priority(tmp_path):
+    """The service raises its control thread to SCHED_FIFO itself (pacing.realtime): the
+    unit grants the configured priority by RLIMIT_RTPRIO, with no capability, and does
+    not forbid it; README.md says so. A bad value is a problem systemd reports."""
     unit = "flatfield-companion@.service"
     text = (UNITS / unit).read_text()
+    one = {k: v[-1] for k, v in _directives(text).items()}
+    assert int(one["Service.LimitRTPRIO"]) >= Config().control.realtime_priority > 0
+    assert "Service.RestrictRealtime" not in one and one["Service.CapabilityBoundingSet"] == ""
     readme = (ROOT / "README.md").read_text()
-    for line in REALTIME_DROPIN.splitlines()[1:]:
-        assert f"#   {line}\n" in text and f"# {line}\n" in readme, line
-    assert verify(tmp_path, unit, text, REALTIME_DROPIN) == []
+    assert f"`LimitRTPRIO={one['Service.LimitRTPRIO']}`" in readme
+    assert f"`control.realtime_priority`, {Config().control.realtime_priority}" in readme
+    assert verify(tmp_path, unit, text) == []
     broken = tmp_path / "broken"
     broken.mkdir()
-    problems = verify(broken, unit, text, REALTIME_DROPIN.replace("=fifo", "=fifox"))
-    assert any(p.startswith(f"{unit}.d/test.conf:") for p in problems), problems
+    problems = verify(broken, unit, text.replace("LimitRTPRIO=40", "LimitRTPRIO=forty"))
+    assert any(p.startswith(unit) and "forty" in p for p in problems), problems
 
 
 def _directives(text: str) -> dict[str, list[str]]:

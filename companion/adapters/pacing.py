@@ -2,22 +2,26 @@
 
 :class:`TickPacer` is the control loop's clock: it waits (on the event loop, serving its
 I/O meanwhile) for the next tick, started by the arrival of a mocap pose or by a timer
-on absolute deadlines, and counts each tick's lateness into :class:`LoopStats`. Times
-are the companion's monotonic clock, in seconds.
+on absolute deadlines, and counts each tick's lateness into :class:`LoopStats`.
+:func:`realtime` puts the thread that runs it under the kernel's real-time scheduler,
+so that a timer's wake-up is not queued behind the host's other processes. Times are
+the companion's monotonic clock, in seconds.
 """
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import itertools
 import math
+import os
 import resource
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
-__all__ = ["LoopStats", "TickPacer"]
+__all__ = ["LoopStats", "TickPacer", "realtime"]
 
 
 @dataclasses.dataclass
@@ -165,3 +169,40 @@ class TickPacer:
 def _wake(waiter: asyncio.Future) -> None:
     if not waiter.done():
         waiter.set_result(None)
+
+
+@contextlib.contextmanager
+def realtime(priority: int) -> Iterator[tuple[bool, str]]:
+    """The calling thread under SCHED_FIFO at ``priority`` (1-99) for the block, then
+    under the policy it had; yields (whether it got it, what it got in words).
+
+    Under the normal scheduler a timer's wake-up waits for whatever else runs on the
+    core: measured on a 2-core host flying the plant, a thread woken by select() every
+    5 ms started p99 0.44-0.74 ms late (max 3.4 ms), and 0.07 ms (max 0.21 ms) under
+    SCHED_FIFO; a nice of -10 did not help (0.60 ms). Only this thread is raised:
+    SCHED_RESET_ON_FORK gives the threads and processes it starts (the executor's, the
+    field certification's) the normal scheduler, so that their work cannot hold a core
+    from the rest of the host. The kernel's real-time throttling (95 % of each second by
+    default) still bounds a thread that never blocks.
+
+    Needs CAP_SYS_NICE or an RLIMIT_RTPRIO of at least ``priority`` (systemd:
+    ``LimitRTPRIO=``); without, the thread keeps its policy and the text says why.
+    0 asks for nothing."""
+    if priority <= 0:
+        yield False, "normal scheduler (control.realtime_priority 0)"
+        return
+    try:
+        old = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK,
+                              os.sched_param(priority))
+    except (OSError, AttributeError) as exc:  # EPERM, or a host without the call
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc)
+        yield False, (f"normal scheduler: SCHED_FIFO {priority} refused ({why}; needs "
+                      f"CAP_SYS_NICE or LimitRTPRIO={priority})")
+        return
+    try:
+        yield True, f"SCHED_FIFO priority {priority}"
+    finally:
+        # With the flag kept: a thread without CAP_SYS_NICE (systemd's LimitRTPRIO=) may
+        # lower its policy but not clear SCHED_RESET_ON_FORK.
+        os.sched_setscheduler(0, old[0] | os.SCHED_RESET_ON_FORK, old[1])

@@ -253,7 +253,8 @@ def format_table(f: dict) -> str:
                 f"{r['jitter_p50_ms']:.3f} ms, p99 {r['jitter_p99_ms']:.3f} ms (goal <= "
                 f"{g['cpu_jitter_p99_ms']:.1f}); pose to setpoint p50 {r['latency_p50_ms']:.2f} ms, "
                 f"p99 {r['latency_p99_ms']:.2f} ms (goal <= {g['cpu_latency_p99_ms']:.0f}); "
-                f"tick work p50 {r['compute_p50_ms']:.3f} ms, p99 {r['compute_p99_ms']:.3f} ms"
+                f"tick work p50 {r['compute_p50_ms']:.3f} ms, p99 {r['compute_p99_ms']:.3f} ms; "
+                f"control thread {'SCHED_FIFO' if r['realtime'] else 'normal scheduler'}"
                 + (f"; stopped: {', '.join(r['stopped_processes'])}" if r["stopped_processes"] else ""))
         return "\n".join(lines)
     if f["what"] == "tick":
@@ -398,12 +399,14 @@ def measure_cpu(seconds: float, rates=(200.0, 500.0)) -> dict:
                     w = [e for e in _events(folder / "flights", "loop")
                          if e["t"] - e["window_s"] >= t0 - 1e-6][:need]
                 dead = f.dead()
+                sched = _events(folder / "flights", "scheduler")
 
         def over(key: str, how) -> float:
             return float(how([e[key] for e in w])) if w else float("nan")
 
         out["rates"][f"{rate:g}"] = {
             "reports": len(w), "stopped_processes": dead,
+            "realtime": bool(sched and sched[0]["realtime"]),  # pacing.realtime granted
             "cpu_pct": over("cpu_pct", np.mean), "cpu_pct_max": over("cpu_pct", np.max),
             "rate_hz": over("rate_hz", np.mean),
             "overruns": int(sum(e["overruns"] for e in w)),
