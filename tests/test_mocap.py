@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 from companion.config import MocapConfig
 from companion.adapters.natnet import (NAT_FRAMEOFDATA, NAT_SERVERINFO, MocapFrame, NatNetError,
-                             NatNetReceiver, axes_matrix, connect_packet, parse_frame,
+                             NatNetReceiver, axes_matrix, connect_packet, frame_fields, parse_frame,
                              parse_modeldef, parse_server_info, to_ned)
 from conftest import free_udp_port, plant_in_thread
 from fields.rotation import euler_to_quat, matrix_to_quat, quat_normalize, quat_to_matrix
@@ -169,7 +169,10 @@ def test_hostile_datagrams_are_counted_and_the_stream_goes_on():
         rx, n_before = asyncio.run(main())
     c = rx.counters
     # Random bytes that happen to start like another message id are "other", never fatal.
-    assert c.malformed + c.other == len(junk) and c.malformed >= 8
+    # The four that say NAT_FRAMEOFDATA (cut frames) come from an address other than the
+    # stream's: ignored as foreign before they are parsed; the rest are malformed.
+    assert c.malformed + c.other + c.foreign_source == len(junk)
+    assert c.foreign_source == 4 and c.malformed >= 4
     assert c.callback_errors == 1
     assert len(received) > n_before + 20  # poses keep coming after the garbage
 
@@ -344,6 +347,22 @@ def test_parser_agrees_with_the_independent_parser(frame, version):
     data = encode_frame(frame, version)
     ours = parse_frame(data, version)
     _assert_same(ours, _independent(data, version), version)
+
+
+@pytest.mark.lockstep
+@settings(max_examples=300, deadline=None)
+@given(frames, versions, st.integers(0, 7))
+def test_the_one_body_read_is_the_full_parse_s_first_of_that_id(frame, version, pick):
+    """frame_fields(..., only=id), as the receiver reads a fleet's frames: the frame of the
+    full parse, with its first body of that id alone (none where it has none)."""
+    data = encode_frame(frame, version)
+    full = parse_frame(data, version)
+    ids = [b.id for b in full.rigid_bodies]
+    want = ids[pick] if pick < len(ids) else (max(ids, default=0) + 1)
+    one = frame_fields(data, version, want)
+    body = full.body(want)
+    assert one[1] == ((body,) if body is not None else ())
+    assert MocapFrame(*one[:1], full.rigid_bodies, *one[2:]) == full
 
 
 def _fix_header(payload: bytes) -> bytes:

@@ -36,7 +36,7 @@ from companion.flight.values import MocapPose
 
 __all__ = [
     "NatNetError", "RigidBody", "MocapFrame", "ServerInfo", "RigidBodyDescription",
-    "parse_frame", "parse_server_info", "parse_modeldef", "connect_packet", "to_ned",
+    "parse_frame", "frame_fields", "parse_server_info", "parse_modeldef", "connect_packet", "to_ned",
     "axes_matrix",
     "NatNetCounters", "NatNetReceiver",
     "NAT_CONNECT", "NAT_SERVERINFO", "NAT_REQUEST_MODELDEF", "NAT_MODELDEF",
@@ -131,11 +131,13 @@ class RigidBodyDescription:
 
 # ---- byte reader ------------------------------------------------------------------------
 _I32, _U32, _H = struct.Struct("<i"), struct.Struct("<I"), struct.Struct("<hH")
+_SIZED = struct.Struct("<ii")                       # 4.1+ section header: count, byte count
 _RB = struct.Struct("<i3f4ffh")                     # 38 bytes
 _LABELED = 26                                      # id, 3f, size, int16 params, residual
 _SUFFIX = struct.Struct("<IId3Q")                  # timecode, sub, timestamp, 3 stamps
 _PRECISION = struct.Struct("<II")
 _PARAMS = struct.Struct("<h")
+_SUFFIX41 = struct.Struct("<IId3QIIh")              # 4.1+: the three at once
 
 
 class _Reader:
@@ -174,6 +176,30 @@ class _Reader:
             raise NatNetError(f"{what} {n} impossible with {self.left} bytes left")
         return n
 
+    def section(self, what: str, item_min: int, sized: bool) -> tuple[int, int | None]:
+        """A section's header: (item count, end offset where the version sends the
+        section's byte count, 4.1+), read at once (the frame is a dozen sections, most
+        of them empty: this is most of a frame's parse)."""
+        pos, end = self.pos, self.end
+        if sized:
+            if pos + 8 > end:
+                raise NatNetError(f"truncated at byte {pos}: {what} and byte count need 8 "
+                                  f"bytes, {end - pos} left")
+            n, size = _SIZED.unpack_from(self.data, pos)
+            pos += 8
+            if size < 0 or pos + size > end:
+                raise NatNetError(f"{what}: byte count {size} with {end - pos} bytes left")
+        else:
+            if pos + 4 > end:
+                raise NatNetError(f"truncated at byte {pos}: {what} needs 4 bytes, "
+                                  f"{end - pos} left")
+            (n,) = _I32.unpack_from(self.data, pos)
+            pos += 4
+        if n < 0 or n * item_min > end - pos:
+            raise NatNetError(f"{what} {n} impossible with {end - pos} bytes left")
+        self.pos = pos
+        return n, (pos + size if sized else None)
+
     def skip(self, n: int, what: str) -> None:
         self.need(n, what)
         self.pos += n
@@ -198,16 +224,6 @@ def _payload(data: bytes, message_id: int) -> memoryview:
     return memoryview(data)[4:]
 
 
-def _section(r: _Reader, version: tuple[int, int], what: str, item_min: int) -> tuple[int, int | None]:
-    """(count, end offset if the version sends a byte count)."""
-    n = r.count(what, item_min)
-    if version >= (4, 1):
-        size = r.i32(f"{what} byte count")
-        r.need(size, f"{what} data")
-        return n, r.pos + size
-    return n, None
-
-
 def _close(r: _Reader, end: int | None, what: str) -> None:
     if end is not None and r.pos != end:
         raise NatNetError(f"{what}: byte count says {end} but items end at {r.pos}")
@@ -222,63 +238,85 @@ def parse_frame(data: bytes, version: tuple[int, int]) -> MocapFrame:
     """A NAT_FRAMEOFDATA packet (header included) of NatNet ``version`` (major, minor >= 3.0).
 
     Raises NatNetError on anything that does not parse; never IndexError/struct.error."""
+    return MocapFrame(*frame_fields(data, version))
+
+
+def frame_fields(data: bytes, version: tuple[int, int], only: int | None = None) -> tuple:
+    """:class:`MocapFrame`'s fields, in its order, of a NAT_FRAMEOFDATA packet: what
+    :func:`parse_frame` checks and reads, with ``only`` the id of the one rigid body
+    wanted (its first, or none): the frame's other bodies are checked for room, not
+    decoded (a fleet's frame carries every vehicle's)."""
     version = (int(version[0]), int(version[1]))
     if version < (3, 0):
         raise NatNetError(f"NatNet {version[0]}.{version[1]}: only 3.0 and later are read")
+    sized = version >= (4, 1)
     r = _Reader(_payload(data, NAT_FRAMEOFDATA))
     frame_number = r.i32("frame number")
 
-    n, end = _section(r, version, "marker set count", 5)
+    n, end = r.section("marker set count", 5, sized)
     for _ in range(n):
         r.cstring("marker set name")
         r.skip(12 * r.count("marker count", 12), "marker positions")
     _close(r, end, "marker sets")
 
-    n, end = _section(r, version, "legacy marker count", 12)
+    n, end = r.section("legacy marker count", 12, sized)
     r.skip(12 * n, "legacy markers")
     _close(r, end, "legacy markers")
 
-    n, end = _section(r, version, "rigid body count", _RB.size)
-    bodies = tuple(_rigid_body(r) for _ in range(n))
+    n, end = r.section("rigid body count", _RB.size, sized)
+    if only is None:
+        bodies = tuple(_rigid_body(r) for _ in range(n))
+    else:  # the count fits what is left (section), so every id read is in the payload
+        bodies, start = (), r.pos
+        for k in range(n):
+            if _I32.unpack_from(r.data, start + k * _RB.size)[0] == only:
+                r.pos = start + k * _RB.size
+                bodies = (_rigid_body(r),)
+                break
+        r.pos = start + n * _RB.size
     _close(r, end, "rigid bodies")
 
-    n, end = _section(r, version, "skeleton count", 8)
+    n, end = r.section("skeleton count", 8, sized)
     for _ in range(n):
         r.i32("skeleton id")
         r.skip(_RB.size * r.count("skeleton rigid body count", _RB.size), "skeleton bodies")
     _close(r, end, "skeletons")
 
-    if version >= (4, 1):
-        n, end = _section(r, version, "asset count", 12)
+    if sized:
+        n, end = r.section("asset count", 12, sized)
         for _ in range(n):
             r.i32("asset id")
             r.skip(_RB.size * r.count("asset rigid body count", _RB.size), "asset bodies")
             r.skip(_LABELED * r.count("asset marker count", _LABELED), "asset markers")
         _close(r, end, "assets")
 
-    n, end = _section(r, version, "labeled marker count", _LABELED)
+    n, end = r.section("labeled marker count", _LABELED, sized)
     r.skip(_LABELED * n, "labeled markers")
     _close(r, end, "labeled markers")
 
     for what in ("force plate", "device"):
-        n, end = _section(r, version, f"{what} count", 8)
+        n, end = r.section(f"{what} count", 8, sized)
         for _ in range(n):
             r.i32(f"{what} id")
             for _ in range(r.count(f"{what} channel count", 4)):
                 r.skip(4 * r.count(f"{what} frame count", 4), f"{what} channel data")
         _close(r, end, f"{what}s")
 
-    timecode, timecode_sub, timestamp, s_mid, s_recv, s_tx = r.unpack(_SUFFIX, "frame suffix")
-    p_secs = p_frac = 0
-    # 4.1 added the precision timestamp; a 4.0 stream carries it when Motive already sends
-    # it (the suffix is the last thing, so what is left tells).
-    if version >= (4, 1) or (version >= (4, 0) and r.left >= _PRECISION.size + _PARAMS.size):
-        p_secs, p_frac = r.unpack(_PRECISION, "precision timestamp")
-    (params,) = r.unpack(_PARAMS, "frame params")
+    if sized:
+        (timecode, timecode_sub, timestamp, s_mid, s_recv, s_tx, p_secs, p_frac,
+         params) = r.unpack(_SUFFIX41, "frame suffix")
+    else:
+        timecode, timecode_sub, timestamp, s_mid, s_recv, s_tx = r.unpack(_SUFFIX, "frame suffix")
+        p_secs = p_frac = 0
+        # 4.1 added the precision timestamp; a 4.0 stream carries it when Motive already
+        # sends it (the suffix is the last thing, so what is left tells).
+        if version >= (4, 0) and r.left >= _PRECISION.size + _PARAMS.size:
+            p_secs, p_frac = r.unpack(_PRECISION, "precision timestamp")
+        (params,) = r.unpack(_PARAMS, "frame params")
     if r.left not in (0, 4):  # an optional int32 end-of-data tag, nothing else
         raise NatNetError(f"{r.left} unexpected bytes after the frame suffix")
-    return MocapFrame(frame_number, bodies, timecode, timecode_sub, timestamp, s_mid, s_recv,
-                      s_tx, p_secs, p_frac, bool(params & 1), bool(params & 2))
+    return (frame_number, bodies, timecode, timecode_sub, timestamp, s_mid, s_recv, s_tx,
+            p_secs, p_frac, bool(params & 1), bool(params & 2))
 
 
 def parse_server_info(data: bytes) -> ServerInfo:
@@ -374,12 +412,15 @@ def to_ned(position, q_xyzw, axes: str = "y_up") -> tuple[tuple, tuple]:
     of basis C applies to both sides: R_ned = C R C^T. For a rotation C that conjugation
     maps the quaternion (w, v) to (w, C v), which is what is computed here. The body frame
     is FRD when the vehicle was created upright with its nose along north."""
-    c = axes_matrix(axes)
+    return _to_ned(axes_matrix(axes), position, q_xyzw)
+
+
+def _to_ned(c, position, q_xyzw) -> tuple[tuple, tuple]:
+    (a, b, d), (e, f, g), (h, i, j) = c
     x, y, z = position
     qx, qy, qz, qw = q_xyzw
-    p = tuple(r[0] * x + r[1] * y + r[2] * z for r in c)
-    v = tuple(r[0] * qx + r[1] * qy + r[2] * qz for r in c)
-    return p, (qw, *v)
+    return ((a * x + b * y + d * z, e * x + f * y + g * z, h * x + i * y + j * z),
+            (qw, a * qx + b * qy + d * qz, e * qx + f * qy + g * qz, h * qx + i * qy + j * qz))
 
 
 # ---- asyncio shell ----------------------------------------------------------------------
@@ -501,7 +542,7 @@ class NatNetReceiver:
 
     def __init__(self, cfg: MocapConfig, on_pose: Callable[[MocapPose], None], *,
                  clock: Callable[[], float] = time.monotonic) -> None:
-        axes_matrix(cfg.axes)
+        self._axes = axes_matrix(cfg.axes)
         self.cfg = cfg
         self.on_pose = on_pose
         self.clock = clock
@@ -649,24 +690,26 @@ class NatNetReceiver:
         if self.version is None:
             c.before_version += 1
             return
-        frame = parse_frame(data, self.version)
-        c.frames += 1
-        if source == self._source:
-            self._source_t = t_arrival  # the stream flows, with our body or without it
-        elif t_arrival - self._source_t < SOURCE_SILENCE:
-            c.foreign_source += 1
+        if source != self._source and t_arrival - self._source_t < SOURCE_SILENCE:
+            c.foreign_source += 1  # not even parsed: a flood costs what its reads cost
             if c.foreign_source == 1 or c.foreign_source % 1000 == 0:
                 log.warning("NatNet frames from %s:%d ignored: the stream comes from %s:%d "
                             "(%d ignored so far)", *source[:2], *self._source[:2], c.foreign_source)
             return
-        body = frame.body(self.cfg.rigid_body)
-        if body is None:
+        rb_id = self.cfg.rigid_body
+        fields = frame_fields(data, self.version, rb_id)
+        frame_number, bodies, timestamp = fields[0], fields[1], fields[4]
+        c.frames += 1
+        if source == self._source:
+            self._source_t = t_arrival  # the stream flows, with our body or without it
+        if not bodies:
             c.missing_body += 1
             if not self._warned_missing:
                 self._warned_missing = True
-                log.warning("NatNet frame %d has no rigid body %d (has %s)", frame.frame_number,
-                            self.cfg.rigid_body, [b.id for b in frame.rigid_bodies])
+                log.warning("NatNet frame %d has no rigid body %d (has %s)", frame_number,
+                            rb_id, [b.id for b in parse_frame(data, self.version).rigid_bodies])
             return
+        (body,) = bodies
         if source != self._source:
             if self._source is not None:
                 log.warning("NatNet stream now from %s:%d (%s:%d silent %.2f s)", *source[:2],
@@ -674,9 +717,9 @@ class NatNetReceiver:
             self._source, self._source_t = source, t_arrival
         if not body.tracking_valid:
             c.not_tracked += 1
-        p, q = to_ned(body.position, body.q_xyzw, self.cfg.axes)
-        t_data = self._clock_map.arrival(frame.timestamp, t_arrival)
-        pose = MocapPose(t_data - self.cfg.latency, p, q, frame.frame_number,
+        p, q = _to_ned(self._axes, body.position, body.q_xyzw)
+        t_data = self._clock_map.arrival(timestamp, t_arrival)
+        pose = MocapPose(t_data - self.cfg.latency, p, q, frame_number,
                          body.tracking_valid, body.mean_error, t_arrival)
         self.late = t_arrival - t_data >= LATE
         c.poses += 1
