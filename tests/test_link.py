@@ -739,3 +739,39 @@ def test_body_rates_are_timed_by_the_autopilot_stamp_so_a_queued_backlog_stays_o
     # The offset may grow by the clocks' drift allowance over the 0.7 s held.
     assert times == pytest.approx(expected, abs=BootClock.DRIFT * 0.7 + 1e-9)
     assert now[0] - times[0] > 0.65  # the first of the burst is 0.68 s old, not 'now'
+
+
+def test_datagrams_queued_while_the_loop_was_held_are_all_read_in_its_next_pass():
+    """A burst queued in the socket (streams due at one instant, or what arrived while
+    the process was not scheduled) is read in the pass after it, not one datagram per
+    loop pass: a tick there sees the newest telemetry. At most _Datagrams.DRAIN + 1 per
+    wake-up, so a flood cannot hold the loop."""
+    from companion.adapters.link import _Datagrams
+
+    m = mavlink.MAVLink(None, 1, 1)
+    burst = [_frame(m.attitude_encode(20 * k, 0.0, 0.0, 0.0, 0.01 * k, 0.0, 0.0))
+             for k in range(1, 41)]
+
+    async def main():
+        host, port = "127.0.0.1", free_udp_port()
+        link = MavlinkLink(LinkConfig(url=f"udpin:{host}:{port}"))
+        await link.open()
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                for frame in burst:  # loopback: in the link's socket when sendto returns
+                    s.sendto(frame, (host, port))
+                await asyncio.sleep(0)  # the pass whose select sees the socket readable
+                await asyncio.sleep(0)
+                first, rates = link.stats.rx, link.telemetry.body_rates
+                for _ in range(200):  # a flood: DRAIN + 1 per pass at most
+                    s.sendto(burst[0], (host, port))
+                await asyncio.sleep(0)
+                await asyncio.sleep(0)
+                second = link.stats.rx - first
+            return first, second, rates
+        finally:
+            await link.close()
+
+    first, second, rates = asyncio.run(main())
+    assert first == len(burst) and rates[0] == pytest.approx(0.4)
+    assert 0 < second <= _Datagrams.DRAIN + 1

@@ -39,6 +39,7 @@ import hashlib
 import logging
 import math
 import os
+import socket
 import stat
 import struct
 import time
@@ -460,11 +461,43 @@ class BootClock:
 
 
 class _Datagrams(asyncio.DatagramProtocol):
+    """Hands each datagram to the link, then drains the socket: asyncio reads one
+    datagram per loop pass, so what arrives together (an autopilot sends its streams
+    due at one instant back to back) would take a pass each, and after the process was
+    not scheduled for a while the tick after it would see the telemetry queued
+    meanwhile one pass at a time, the newest last. Read through a duplicate of the
+    transport's socket (the transport's own is not exposed), on the same queue."""
+
+    DRAIN = 64  # datagrams read per wake-up at most: a flood cannot hold the loop
+
     def __init__(self, link: "MavlinkLink") -> None:
         self.link = link
+        self._sock: socket.socket | None = None
+
+    def connection_made(self, transport) -> None:
+        ts = transport.get_extra_info("socket")
+        self._sock = socket.socket(ts.family, ts.type, ts.proto, fileno=os.dup(ts.fileno()))
+        self._sock.setblocking(False)
+
+    def connection_lost(self, exc) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
 
     def datagram_received(self, data: bytes, addr) -> None:
-        self.link._datagram(data, addr)
+        link = self.link
+        link._datagram(data, addr)
+        if self._sock is None:
+            return
+        recv = self._sock.recvfrom
+        for _ in range(self.DRAIN):
+            try:
+                data, addr = recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # a pending ICMP error (udpout, the vehicle not listening yet):
+                return       # read here instead of by the transport, which only logs it
+            link._datagram(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable while the vehicle is not listening (udpout): expected.
