@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import dataclasses
 import gc
 import logging
+import os
 import signal
 
 from .airframe import AirframeConfig
@@ -102,6 +104,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     a("--truth", metavar="FILE", help="record ground truth (CSV, 100 Hz) to FILE")
     a("--truth-rate", type=float, default=100.0, metavar="HZ", help="truth sample rate (100)")
     a("--seed", type=int, default=1, help="seed of the sensor and mocap noise")
+    a("--realtime", type=int, default=0, metavar="PRIORITY",
+      help="run the plant under SCHED_FIFO at PRIORITY (1-99) where the host allows it, so "
+           "that the processes it flies beside cannot delay it (default 0: the normal "
+           "scheduler)")
     a("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
 
@@ -164,13 +170,41 @@ async def _main(cfg: PlantConfig) -> None:
         log.info("plant stopped")
 
 
+def take_realtime(priority: int) -> bool:
+    """The whole plant process under SCHED_FIFO at ``priority`` (0: left as it is): every
+    thread it has (numpy's and scipy's BLAS start theirs at import), and so the threads it
+    starts later, which inherit it. The plant stands for an autopilot and a mocap system,
+    each on hardware of its own: on a shared host, the services it flies beside (whose
+    control loops are real-time too) must not delay its physics or its frames. Refused
+    (no CAP_SYS_NICE, no RLIMIT_RTPRIO, a kernel that refuses it): a warning, and the
+    plant runs under the normal scheduler."""
+    if priority <= 0:
+        return False
+    fifo = os.sched_param(priority)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, fifo)
+    except OSError as exc:
+        log.warning("real-time scheduling (SCHED_FIFO %d) refused: %s; the plant runs under "
+                    "the normal scheduler", priority, exc)
+        return False
+    for tid in map(int, os.listdir("/proc/self/task")):
+        with contextlib.suppress(ProcessLookupError):  # a thread that has just ended
+            os.sched_setscheduler(tid, os.SCHED_FIFO, fifo)
+    log.info("the plant runs under SCHED_FIFO %d", priority)
+    return True
+
+
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if not 0 <= args.realtime <= 99:
+        log.error("--realtime %d: a SCHED_FIFO priority is 1-99 (0: off)", args.realtime)
+        return 2
     try:
         cfg = config_from_args(args)
     except ValueError as exc:
         log.error("%s", exc)
         return 2
+    take_realtime(args.realtime)
     try:
         asyncio.run(_main(cfg))
     except OSError as exc:

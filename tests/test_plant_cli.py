@@ -70,3 +70,54 @@ def test_the_plant_never_imports_the_companion():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+def test_the_plant_takes_the_realtime_scheduler_for_all_its_threads(tmp_path):
+    """`--realtime 50`: every thread of the process runs under SCHED_FIFO 50, above the
+    service's control loop (control.realtime_priority 40)."""
+    from companion.config import Config
+    from companion.lab.demo import PLANT_PRIORITY
+
+    assert PLANT_PRIORITY > Config().control.realtime_priority
+    log = tmp_path / "plant.log"
+    with log.open("w") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "sitl_plant", "--realtime", str(PLANT_PRIORITY),
+             "--mavlink", f"udp://127.0.0.1:{free_udp_port()}?local={free_udp_port()}",
+             "--natnet", "off", "--truth", str(tmp_path / "truth.csv")],
+            stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + 30.0
+        while "plant running" not in log.read_text() and time.monotonic() < deadline:
+            assert proc.poll() is None, log.read_text()
+            time.sleep(0.1)
+        assert f"the plant runs under SCHED_FIFO {PLANT_PRIORITY}" in log.read_text()
+        policies = [(os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority)
+                    for t in os.listdir(f"/proc/{proc.pid}/task")]
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+    # Its BLAS threads from before the raise too, and the truth writer started after it.
+    assert len(policies) >= 2 and set(policies) == {(os.SCHED_FIFO, PLANT_PRIORITY)}, policies
+    assert proc.returncode == 0
+
+
+def test_the_plant_refused_realtime_runs_on_and_says_why():
+    code = ("import logging, os, resource, sys\n"
+            "logging.basicConfig(level=logging.INFO, stream=sys.stdout)\n"
+            "from sitl_plant.cli import take_realtime\n"
+            "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))\n"
+            "os.getuid() == 0 and os.setuid(65534)\n"
+            "print('granted', take_realtime(50), os.sched_getscheduler(0) == os.SCHED_OTHER)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "real-time scheduling (SCHED_FIFO 50) refused" in out.stdout
+    assert "the plant runs under the normal scheduler" in out.stdout
+    assert out.stdout.strip().endswith("granted False True")
+
+
+def test_the_plant_refuses_a_priority_out_of_range():
+    out = subprocess.run([sys.executable, "-m", "sitl_plant", "--realtime", "100"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2
+    assert "--realtime 100: a SCHED_FIFO priority is 1-99" in out.stderr

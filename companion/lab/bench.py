@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import asyncio
 import statistics
-import sys
 import time
 
 import numpy as np
@@ -108,15 +107,15 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
     from pathlib import Path
 
     from companion.config import config_from_dict
-    from companion.lab.demo import _spawn, _stop, free_port
+    from companion.lab.demo import _spawn, _stop, free_port, plant_command
     from companion.service import CompanionService, run_service
     from companion.flight.values import FlightMode
 
     with tempfile.TemporaryDirectory() as tmp:
         p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
-        plant = _spawn([sys.executable, "-m", "sitl_plant",
-                        "--mavlink", f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}",
-                        "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}"], Path(tmp) / "plant.log")
+        plant = _spawn(plant_command(
+            "--mavlink", f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}",
+            "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}"), Path(tmp) / "plant.log")
         cfg = config_from_dict({
             "control": {"rate_hz": rate_hz},
             "link": {"url": f"udpin:127.0.0.1:{p['mavlink']}"},

@@ -34,7 +34,7 @@ from companion.config import ZenohConfig, config_from_dict, describe
 from companion.lab.windows import SETTLE_S, tracking_figures
 from fields import paper
 
-__all__ = ["DemoOptions", "run_demo", "Truth", "read_truth", "free_port"]
+__all__ = ["DemoOptions", "run_demo", "Truth", "read_truth", "free_port", "plant_command"]
 
 START_TIMEOUT = 60.0  # s: to take off and reach the field
 LAND_TIMEOUT = 30.0  # s
@@ -108,6 +108,20 @@ def _config(opts: DemoOptions, ports: dict, out: Path) -> dict:
         "field": {"spec": spec},
         "log": {"dir": str(out / "flights"), "level": "info"},
     }
+
+
+# The plant stands for an autopilot and a mocap system, hardware of their own that no
+# load on the companion computer delays: it runs under SCHED_FIFO above the service's
+# control loop (control.realtime_priority, 40 by default), where the host allows it.
+# Below it, the real-time services beside it were served first, and ten of them on two
+# cores starved the one plant process that flies their vehicles: every mocap stream
+# paused 0.3 s at take-off and every vehicle coasted and landed (`bench fleet`).
+PLANT_PRIORITY = 50
+
+
+def plant_command(*args: str) -> list[str]:
+    """The command line of a plant process (sitl_plant) with ``args``, real-time."""
+    return [sys.executable, "-m", "sitl_plant", "--realtime", str(PLANT_PRIORITY), *args]
 
 
 def _spawn(argv: list[str], logfile: Path) -> subprocess.Popen:
@@ -227,10 +241,11 @@ def run_demo(opts: DemoOptions, log=print) -> dict:
     cfg_path.write_text(describe(cfg))
     truth_path = out / "truth.csv"
     t0 = time.monotonic()
-    plant = _spawn([sys.executable, "-m", "sitl_plant", "--autopilot", opts.autopilot,
-                    "--mavlink", f"udp://127.0.0.1:{ports['mavlink']}?local={ports['plant_local']}",
-                    "--natnet", f"127.0.0.1:{ports['natnet']}:{ports['natnet_data']}",
-                    "--truth", str(truth_path), "--seed", str(opts.seed)], out / "plant.log")
+    plant = _spawn(plant_command(
+        "--autopilot", opts.autopilot,
+        "--mavlink", f"udp://127.0.0.1:{ports['mavlink']}?local={ports['plant_local']}",
+        "--natnet", f"127.0.0.1:{ports['natnet']}:{ports['natnet_data']}",
+        "--truth", str(truth_path), "--seed", str(opts.seed)), out / "plant.log")
     plant_t0 = time.monotonic()
     companion = _spawn([sys.executable, "-m", "companion", "companion", "--config",
                         str(cfg_path)], out / "companion.log")

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.config import config_from_dict, describe
-from companion.lab.demo import _spawn, _stop, free_port
+from companion.lab.demo import _spawn, _stop, free_port, plant_command
 
 __all__ = ["Fleet", "fleet", "consecutive_ports", "Solo", "solo"]
 
@@ -97,11 +97,10 @@ def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dic
 
     try:
         spawn("router", [sys.executable, "-m", "companion", "router", "--listen", f.router])
-        spawn("plant", [sys.executable, "-m", "sitl_plant", "--vehicles", str(n),
-                        "--physics-rate", str(physics_hz),
-                        "--mavlink", f"udp://127.0.0.1:{mav}?local={local}",
-                        "--natnet", f"127.0.0.1:{natnet}:{data}", "--truth", str(f.truth),
-                        *plant_args])
+        spawn("plant", plant_command("--vehicles", str(n), "--physics-rate", str(physics_hz),
+                                     "--mavlink", f"udp://127.0.0.1:{mav}?local={local}",
+                                     "--natnet", f"127.0.0.1:{natnet}:{data}",
+                                     "--truth", str(f.truth), *plant_args))
         time.sleep(1.0)  # the router listening before the vehicles connect
         for i, spec in enumerate(specs):
             vid = f"uav{i + 1}"
@@ -166,10 +165,10 @@ def solo(folder: Path, config: dict | None = None, plant_args: tuple = (), *,
             "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
             "zenoh": {"enabled": False}, "log": {"dir": str(folder / "flights")}}
     (folder / "uav1.toml").write_text(describe(config_from_dict(_merged(base, config))))
-    plant = _spawn([sys.executable, "-m", "sitl_plant", "--mavlink",
-                    f"udp://127.0.0.1:{mavlink_port or p['mavlink']}?local={p['local']}",
-                    "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}",
-                    "--truth", str(folder / "truth.csv"), *plant_args], folder / "plant.log")
+    plant = _spawn(plant_command(
+        "--mavlink", f"udp://127.0.0.1:{mavlink_port or p['mavlink']}?local={p['local']}",
+        "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}",
+        "--truth", str(folder / "truth.csv"), *plant_args), folder / "plant.log")
     comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
                    str(folder / "uav1.toml")], folder / "companion.log")
     try:
