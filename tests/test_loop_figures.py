@@ -34,3 +34,18 @@ def test_jitter_is_lateness_against_what_was_due():
     assert 1.9 < r["jitter_p99_ms"] <= 3.0
     assert abs(r["compute_p50_ms"] - 0.4) < 1e-9 and 0.4 < r["compute_p99_ms"] <= 5.0
     assert r["rate_hz"] == 100.0
+
+
+def test_the_floor_bench_answers_the_traffic_it_is_sent():
+    """`bench floor`: both loops receive the streams and answer each mocap frame and each
+    deadline. Margins: a busy machine's loops run late, never ahead (half the rates)."""
+    from companion.lab.floor import MAVLINK_HZ, MOCAP_HZ, measure_floor
+
+    f = measure_floor(seconds=1.0, rate_hz=100.0)
+    assert set(f["loops"]) == {"asyncio", "select"}
+    for r in f["loops"].values():
+        assert 0.5 * MOCAP_HZ < r["mocap_per_s"] < 1.2 * MOCAP_HZ, r
+        assert 0.5 * MAVLINK_HZ < r["mavlink_per_s"] < 1.2 * MAVLINK_HZ, r
+        # one per frame and one per deadline: more than either stream alone
+        assert r["sent_per_s"] > r["mocap_per_s"] + 0.5 * 100.0, r
+        assert 0.0 < r["cpu_pct"] < 100.0, r

@@ -151,6 +151,23 @@ def test_the_unit_lets_the_control_thread_take_its_realtime_priority(tmp_path):
     assert any(p.startswith(unit) and "forty" in p for p in problems), problems
 
 
+def test_the_plant_unit_runs_it_above_the_services_control_loops(tmp_path):
+    """The plant's unit asks for the harnesses' priority (companion.lab.demo), above the
+    service's, grants it by RLIMIT_RTPRIO and lets it be set (sched_setscheduler is in
+    @resources)."""
+    from companion.lab.demo import PLANT_PRIORITY
+
+    unit = "flatfield-plant@.service"
+    text = (UNITS / unit).read_text()
+    d = _directives(text)
+    one = {k: v[-1] for k, v in d.items()}
+    assert f"plant --realtime {PLANT_PRIORITY} " in one["Service.ExecStart"]
+    assert int(one["Service.LimitRTPRIO"]) >= PLANT_PRIORITY > Config().control.realtime_priority
+    assert "Service.RestrictRealtime" not in one
+    assert not any("@resources" in v for v in d["Service.SystemCallFilter"])
+    assert verify(tmp_path, unit, text) == []
+
+
 def _directives(text: str) -> dict[str, list[str]]:
     """'Section.Key' -> values, in order (a key may repeat); comments skipped."""
     out: dict[str, list[str]] = {}

@@ -17,6 +17,7 @@ TARGETS = {  # name -> (module, options for its measure())
     "loop": ("companion.lab.bench", {"what": "loop"}),
     "cpu": ("companion.lab.bench", {"what": "cpu"}),
     "fleet": ("companion.lab.bench", {"what": "fleet"}),
+    "floor": ("companion.lab.floor", {}),
     "soak": ("companion.lab.bench", {"what": "soak"}),
     "soak-realtime": ("companion.lab.bench", {"what": "soak_realtime"}),
     "robustness": ("companion.lab.robustness", {}),
