@@ -61,15 +61,20 @@ def test_flatfield_plant_help(capsys):
     assert "--autopilot" in out and "--truth" in out and "--natnet" in out
 
 
+def _python(code: str) -> str:
+    """What ``python -c code`` prints; it must exit 0."""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
 def test_the_plant_never_imports_the_companion():
     code = ("import sys, pkgutil, importlib, sitl_plant\n"
             "for m in pkgutil.walk_packages(sitl_plant.__path__, 'sitl_plant.'):\n"
             "    if m.name != 'sitl_plant.__main__':\n"
             "        importlib.import_module(m.name)\n"
             "print(sorted(n for n in sys.modules if n.split('.')[0] == 'companion'))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "[]"
+    assert _python(code).strip() == "[]"
 
 
 def test_the_plant_takes_the_realtime_scheduler_for_all_its_threads(tmp_path):
@@ -109,11 +114,10 @@ def test_the_plant_refused_realtime_runs_on_and_says_why():
             "resource.setrlimit(resource.RLIMIT_RTPRIO, (0, 0))\n"
             "os.getuid() == 0 and os.setuid(65534)\n"
             "print('granted', take_realtime(50), os.sched_getscheduler(0) == os.SCHED_OTHER)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    assert "real-time scheduling (SCHED_FIFO 50) refused" in out.stdout
-    assert "the plant runs under the normal scheduler" in out.stdout
-    assert out.stdout.strip().endswith("granted False True")
+    out = _python(code)
+    assert "real-time scheduling (SCHED_FIFO 50) refused" in out
+    assert "the plant runs under the normal scheduler" in out
+    assert out.strip().endswith("granted False True")
 
 
 def test_the_plant_refuses_a_priority_out_of_range():

@@ -180,25 +180,20 @@ class _Reader:
         """A section's header: (item count, end offset where the version sends the
         section's byte count, 4.1+), read at once (the frame is a dozen sections, most
         of them empty: this is most of a frame's parse)."""
+        if not sized:
+            return self.count(what, item_min), None
         pos, end = self.pos, self.end
-        if sized:
-            if pos + 8 > end:
-                raise NatNetError(f"truncated at byte {pos}: {what} and byte count need 8 "
-                                  f"bytes, {end - pos} left")
-            n, size = _SIZED.unpack_from(self.data, pos)
-            pos += 8
-            if size < 0 or pos + size > end:
-                raise NatNetError(f"{what}: byte count {size} with {end - pos} bytes left")
-        else:
-            if pos + 4 > end:
-                raise NatNetError(f"truncated at byte {pos}: {what} needs 4 bytes, "
-                                  f"{end - pos} left")
-            (n,) = _I32.unpack_from(self.data, pos)
-            pos += 4
+        if pos + 8 > end:
+            raise NatNetError(f"truncated at byte {pos}: {what} and byte count need 8 "
+                              f"bytes, {end - pos} left")
+        n, size = _SIZED.unpack_from(self.data, pos)
+        pos += 8
+        if size < 0 or pos + size > end:
+            raise NatNetError(f"{what}: byte count {size} with {end - pos} bytes left")
         if n < 0 or n * item_min > end - pos:
             raise NatNetError(f"{what} {n} impossible with {end - pos} bytes left")
         self.pos = pos
-        return n, (pos + size if sized else None)
+        return n, pos + size
 
     def skip(self, n: int, what: str) -> None:
         self.need(n, what)
