@@ -15,6 +15,7 @@ import pytest
 from companion.flight.control import FEEDFORWARD, Gains, Lead, SE3Controller, ThrustModel, VehicleModel
 from companion.flight.values import Estimate, Health, Reference, SetpointForm
 from fields.rotation import euler_to_quat, quat_to_matrix, vee
+from ulps import assert_ulps
 
 E3 = np.array([0.0, 0.0, 1.0])
 TOL = 1e-12
@@ -187,4 +188,5 @@ def test_reset_clears_the_integral_and_the_last_thrust():
     assert any(c.integral) and c._f_prev != VehicleModel().mass * VehicleModel().g
     c.reset()
     assert tuple(c.integral) == (0.0, 0.0, 0.0)
-    assert c._f_prev == VehicleModel().mass * VehicleModel().g
+    # The weight: one product of the same floats here and in reset (1 ulp: the nudge's margin).
+    assert_ulps(c._f_prev, VehicleModel().mass * VehicleModel().g, 1)

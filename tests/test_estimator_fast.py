@@ -57,7 +57,7 @@ def test_update_is_filterpys_update(kind):
     rng = np.random.default_rng(7 if kind == "pose" else 8)
     est = Estimator()
     m, H = (est._pose, _H_POSE) if kind == "pose" else (est._rate, _H_RATE)
-    np.testing.assert_array_equal(m.H, H)
+    np.testing.assert_array_equal(m.H, H)  # the selection itself, 0s and 1s: no arithmetic
     gate = est.params.gate_chi2 if kind == "pose" else None
     for _ in range(300):
         P = random_covariance(rng)
@@ -94,7 +94,7 @@ def test_gate_verdict_is_the_general_solves_and_a_gated_pose_changes_nothing():
         assert (dx is None) == (d2_ref > gate)
         if dx is None:
             gated += 1
-            np.testing.assert_array_equal(kf.P, P)
+            np.testing.assert_array_equal(kf.P, P)  # a gated pose writes nothing: P as it was
         else:
             fused += 1
     assert fused > 100 and gated > 100
@@ -260,7 +260,7 @@ def test_a_repeated_estimate_is_the_same_and_any_input_renews_it():
     est.add_pose(MocapPose(0.0, (0.0, 0.0, -1.0), (1.0, 0.0, 0.0, 0.0), 1))
     est.set_thrust(0.0, 9.0)
     e1 = est.estimate(0.02)
-    assert est.estimate(0.02) is e1
+    assert est.estimate(0.02) is e1  # the same estimate kept, not computed again
     est.set_thrust(0.01, 5.0)  # a command inside the predicted span changes the estimate
     e2 = est.estimate(0.02)
     assert e2 is not e1 and e2.velocity[2] > e1.velocity[2]
@@ -301,7 +301,7 @@ def test_numpy_scalar_inputs_give_the_float_estimates_of_float_inputs():
         scalars.drag, scalars.external = np.float64(0.3), tuple(np.float64(x) for x in ext)
         out_plain += replay(plain, [(name, args)])
         out_scalars += replay(scalars, [(name, args)])
-    assert out_plain == out_scalars  # exactly: the same float arithmetic
+    assert out_plain == out_scalars  # the same code twice (the scalars made floats): to the bit
     assert type(scalars.drag) is float
     assert all(type(x) is float for x in scalars.external)
     e = scalars.estimate(8.0)
@@ -354,6 +354,7 @@ def test_the_covariance_steps_once_over_thrust_changes_with_their_mean():
         assert not close(kf.F, textbook_F_Q(params, q, np.array(w), f2, dt)[0])
         p, v, qq = est._propagate(p, v, qq, w, [(dt / 3, f1)])
         p, v, qq = est._propagate(p, v, qq, w, [(dt - dt / 3, f2)])
+        # The same code twice: the same compiled step on the same pieces and floats, to the bit.
         assert (kf.p, kf.v, kf.q) == (p, v, qq)
 
 
@@ -429,6 +430,7 @@ def test_the_compiled_steps_refuse_arrays_of_the_wrong_shape_and_a_singular_S():
     R, z, S, K = np.eye(3) * 1e-4, np.array([0.01, 0.0, 0.0]), np.empty((3, 3)), np.empty((12, 3))
     idx = bytes((9, 10, 11))
     _kalman.predict(P, F, Q, out)
+    # Exact, fused or not: F P F^T + Q of identities and zeros multiplies by 0 and 1 and adds 0.
     np.testing.assert_array_equal(out, P)
     d2, dx = _kalman.update(P, idx, R, z, math.inf, out, S, K)
     assert dx[9] == pytest.approx(0.01 / (1 + 1e-4)) and d2 == pytest.approx(1e-4 / (1 + 1e-4))

@@ -119,7 +119,7 @@ def test_round_trip(name):
     again = from_spec(json.loads(json.dumps(f.to_spec())))
     assert again.to_spec() == f.to_spec()
     p = np.array([[0.3, 0.7, -0.4], [1.2, 2.0, -0.6]])
-    assert np.array_equal(again.flow(p), f.flow(p))
+    assert np.array_equal(again.flow(p), f.flow(p))  # the same spec, so the same code twice
 
 
 def test_round_trip_fills_defaults_and_is_stable():

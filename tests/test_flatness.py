@@ -1,4 +1,5 @@
 """The endogenous transform against numerical differentiation along integrated flows."""
+import dataclasses
 import math
 
 import numpy as np
@@ -6,9 +7,10 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from fields import from_spec
-from fields.flatness import YawMode, endogenous, endogenous_point, velocity_yaw
+from fields.flatness import FlatState, YawMode, endogenous, endogenous_point, velocity_yaw
 from fields.paper import limit_cycle
 from fields.rotation import quat_to_matrix
+from ulps import assert_ulps
 
 M, J = 0.8, (4.9e-3, 5.3e-3, 8.8e-3)
 OBSTACLE = {"type": "sum", "terms": [
@@ -75,14 +77,28 @@ def test_pure_yaw_motion_gives_yaw_rate_and_torque():
 def test_single_point_equals_vectorised_and_point_form():
     f = from_spec(limit_cycle(1.4))
     pts = np.array([[0.5, 0.5, -0.3], [1.9, 1.5, -0.5], [0.9, 2.4, -0.6]])
-    many = endogenous(f.flow(pts), (0.2, 0.1, -0.3), M, J)
+    yaw = (0.2, 0.1, -0.3)
+    many = endogenous(f.flow(pts), yaw, M, J)
     for i, p in enumerate(pts):
-        one = endogenous(f.flow(p), (0.2, 0.1, -0.3), M, J)
-        for name in ("euler", "quaternion", "rotation", "body_rates", "body_accel", "torque"):
-            assert np.allclose(getattr(one, name), getattr(many, name)[i], rtol=1e-13, atol=1e-15)
-        e, q, rot, w, wd, thrust, tau = endogenous_point(tuple(f.flow(p).ravel()), (0.2, 0.1, -0.3), M, J)
-        assert np.allclose(q, one.quaternion) and np.allclose(tau, one.torque)
-        assert thrust == pytest.approx(float(one.thrust))
+        one = endogenous(f.flow(p), yaw, M, J)
+        row = FlatState(*(np.asarray(getattr(many, k.name))[i] for k in dataclasses.fields(FlatState)))
+        # Euler angles from numpy's arctan2 (here its AVX-512 kernel) and libm's, each
+        # within 1 ulp of the correctly rounded angle: 2 apart. Their quaternion: three
+        # angles up to 2 ulps of pi apart, halved (3 pi ulps of 1), through cos and sin
+        # 2 ulps apart in products of three: 16.
+        assert_ulps(row.euler, one.euler, 2)
+        assert_ulps(row.quaternion, one.quaternion, 16, scale=1.0)
+        # The rest: the same operations on arrays and on floats but for the heading's cos
+        # and sin (numpy's and libm's, 2 ulps apart: the body axes turned by as much), so
+        # 4 ulps of each quantity's terms: unit axes, |w|, |w'| + |w|^2 (w' is made of
+        # b_i . b_j''), and for the torque J w' + w x J w those times J.
+        w, wd = np.linalg.norm(one.body_rates), np.linalg.norm(one.body_accel)
+        assert_ulps(dataclasses.replace(row, euler=one.euler, quaternion=one.quaternion), one, 4,
+                    scale={"rotation": 1.0, "body_rates": w, "body_accel": wd + w * w,
+                           "torque": max(J) * (wd + 3 * w * w)})
+        # One point's endogenous is endogenous_point: the same code, to the bit.
+        _, q, _, _, _, thrust, tau = endogenous_point(tuple(f.flow(p).ravel()), yaw, M, J)
+        assert (q, tau, thrust) == (tuple(one.quaternion), tuple(one.torque), one.thrust)
 
 
 def test_velocity_yaw_below_min_speed_holds_fallback():

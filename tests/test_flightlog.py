@@ -66,7 +66,7 @@ def test_round_trip_of_ticks_and_events(tmp_path):
     rec = read_flight(flog.path)
     assert len(rec) == 401 and rec.skipped_rows == 0
     assert rec.meta["vehicle_id"] == "uav1" and rec.meta["autopilot"] == "px4"
-    for k, tk in enumerate(ticks):
+    for k, tk in enumerate(ticks):  # the floats written, read back: to the bit
         e = tk.estimate
         assert rec.t[k] == tk.t and rec.mode[k] == tk.mode.value
         assert rec.field_version[k] == tk.field_version
@@ -265,6 +265,7 @@ def test_csv_export_reads_back_as_the_same_flight_and_a_cut_record_is_dropped(tm
     back = read_flight(old)
     assert len(back) == len(rec) == 300 and back.skipped_rows == 0
     for name in ("t", "est_position", "est_q", "ref_position", "ref_thrust", "sp_q", "sp_thrust_n"):
+        # The floats as the CSV's shortest round-trip text: the same bits again.
         assert np.array_equal(getattr(back, name), getattr(rec, name), equal_nan=True), name
     for name in ("mode", "est_health", "sp_form"):
         assert list(getattr(back, name)) == list(getattr(rec, name)), name

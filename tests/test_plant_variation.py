@@ -168,7 +168,7 @@ def test_dryden_turbulence_has_the_configured_mean_spread_and_correlation():
     lag = int(round(tau_w / w.dt))
     assert _autocorrelation(x[:, 2], lag) == pytest.approx(0.5 * math.exp(-1.0), abs=0.06)
     assert abs(np.corrcoef(x[:, 0], x[:, 1])[0, 1]) < 0.05
-    # Seeded: the same gusts again.
+    # Seeded: the same gusts again (the same code twice: to the bit).
     again = DrydenWind(mean, sigma, length, seed=5)
     np.testing.assert_array_equal([again.sample() for _ in range(5)], x[:5])
     assert DrydenWind(mean, sigma, length, seed=6).sample() != tuple(x[0])
