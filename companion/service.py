@@ -40,6 +40,7 @@ from companion.flight.guidance import FieldGuidance
 from companion.adapters.flightlog import STOPPED
 from companion.flight.supervisor import FLYING, Action
 from companion.flight.values import Health, MocapPose, Transition
+from companion.adapters.lifetime import pool_worker
 from companion.adapters.pacing import LoopStats, TickPacer, realtime
 from fields.certification import Box, certify
 from fields.field import Field
@@ -291,9 +292,11 @@ class CompanionService:
         # (measured: a 150 ms pose gap, a coasting failsafe, on a loaded 2-core machine),
         # so it runs in a process of its own, below the service's priority (CERT_NICE);
         # only compiling the accepted field's code (a few ms) is left to the bridge's
-        # thread, so the loop never compiles.
+        # thread, so the loop never compiles. It ends with the service, a SIGKILL
+        # included (adapters.lifetime; forked by the loop's thread, which lives as long).
         self._cert_pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                              initializer=os.nice, initargs=(CERT_NICE,))
+                                              initializer=pool_worker,
+                                              initargs=(os.getpid(), CERT_NICE))
         await loop.run_in_executor(self._cert_pool, check, b"{}")  # start it now, not mid-flight
 
         def validate(payload: bytes):  # bridge worker thread

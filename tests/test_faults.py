@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from companion.config import Config, ConfigError, config_from_dict
-from companion.lab.demo import _clock_offset, _spawn, _stop, free_port, read_truth
+from companion.lab.demo import SERVICE_GRACE, _clock_offset, free_port, read_truth
 from companion.adapters.flightlog import read_flight
 from companion.lab.loopback import solo
 from realtime import STALL_S, wait_for_mode
@@ -60,15 +60,13 @@ def test_sigkill_mid_flight_then_restart_takes_over_in_hold(tmp_path):
         t_kill = time.monotonic()
         v.companion.wait(10)
         time.sleep(0.5)
-        second = _spawn(argv, tmp_path / "second.log")
-        try:
-            # The restarted run (the second folder) has the link, then is watched.
-            wait_for_mode(v.flights, "preflight", 60.0, runs="uav1-*-2",
-                          alive=lambda: second.poll() is None)
-            time.sleep(RESTART_WATCH_S)
-            assert second.poll() is None, (tmp_path / "second.log").read_text()[-2000:]
-        finally:
-            _stop(second, 40.0)  # SIGTERM: lands
+        # Started last, stopped first on the way out of solo (SIGTERM: it lands).
+        second = v.children.spawn("second", argv, tmp_path / "second.log", grace=SERVICE_GRACE)
+        # The restarted run (the second folder) has the link, then is watched.
+        wait_for_mode(v.flights, "preflight", 60.0, runs="uav1-*-2",
+                      alive=lambda: second.poll() is None)
+        time.sleep(RESTART_WATCH_S)
+        assert second.poll() is None, (tmp_path / "second.log").read_text()[-2000:]
     runs = sorted((tmp_path / "flights").glob("uav1-*"), key=lambda d: int(d.name.rsplit("-", 1)[1]))
     assert len(runs) == 2
     killed, restarted = read_flight(runs[0]), read_flight(runs[1])

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -17,7 +16,7 @@ import numpy as np
 import pytest
 
 from companion.config import ZenohConfig
-from companion.lab.demo import _clock_offset, _spawn, read_truth
+from companion.lab.demo import _clock_offset, read_truth
 from companion.adapters.flightlog import read_flight
 from companion.ground.station import GroundStation
 from companion.lab.loopback import fleet
@@ -67,7 +66,7 @@ def test_autopilot_restarted_mid_flight_is_not_flown_until_commanded(tmp_path):
             t_kill = time.monotonic()
             time.sleep(2.0)
             argv[argv.index("--truth") + 1] = str(tmp_path / "truth2.csv")
-            f.procs["plant"] = _spawn(argv, tmp_path / "plant2.log")
+            f.children.spawn("plant", argv, tmp_path / "plant2.log")
             t_disarmed = _wait_mode(got, "disarmed", 15.0)
             time.sleep(5.0)  # does anything arm it meanwhile?
             assert got[-1][2] == "disarmed"
@@ -104,7 +103,7 @@ def test_autopilot_restarted_mid_flight_is_not_flown_until_commanded(tmp_path):
 
 
 SLOW_GROUND_STATION = """
-import os, sys, time
+import os, signal, sys, time
 from companion.config import ZenohConfig
 from companion.adapters.zenoh_session import open_session, session_config
 s = open_session(session_config(ZenohConfig(mode="client", connect=sys.argv[1])))
@@ -113,12 +112,15 @@ def slow(sample):  # a ground station that takes half a second per sample
     global n
     n += 1
     time.sleep(0.5)
+def done(signum, frame):  # subscribed until the test's SIGTERM
+    print("received", n, "in", round(time.monotonic() - t0, 1), flush=True)
+    os._exit(0)  # samples still queued behind the slow callback would hold the exit
+t0 = time.monotonic()
+signal.signal(signal.SIGTERM, done)
 sub = s.declare_subscriber("flatfield/**", slow)
 print("subscribed", flush=True)
-t0 = time.monotonic()
-sys.stdin.read()  # subscribed until the test closes our stdin
-print("received", n, "in", round(time.monotonic() - t0, 1), flush=True)
-os._exit(0)  # samples still queued behind the slow callback would hold the exit
+while True:
+    time.sleep(1.0)
 """
 
 
@@ -173,11 +175,16 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
     with fleet(tmp_path, [limit_cycle()], region=ARENA) as f:
         gs = GroundStation(ZenohConfig(mode="client", connect=f.router))
         got, sub = _state_recorder(gs, "uav1")
-        slow = subprocess.Popen([sys.executable, "-c", SLOW_GROUND_STATION, f.router],
-                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        slow_log = tmp_path / "slow.log"
+        f.children.spawn("slow", [sys.executable, "-c", SLOW_GROUND_STATION, f.router], slow_log,
+                         grace=30.0)
         try:
             _wait_mode(got, "follow", 40.0)
-            assert slow.stdout.readline().strip() == "subscribed"
+            deadline = time.monotonic() + 30.0
+            while "subscribed" not in slow_log.read_text() and time.monotonic() < deadline:
+                assert f.procs["slow"].poll() is None, slow_log.read_text()
+                time.sleep(0.1)
+            assert "subscribed" in slow_log.read_text()
             time.sleep(2.0)
             t0 = time.monotonic()
             sent = _flood(gs, 6.0, 0.05)
@@ -192,16 +199,12 @@ def test_field_update_flood_and_a_slow_ground_station_leave_the_flight_alone(tmp
             service_nice = os.getpriority(os.PRIO_PROCESS, f.procs["uav1"].pid)
             time.sleep(2.0)
             final = gs.show_field("uav1")
-            # Read through the pipe's reader (readline above may hold what follows).
-            slow.stdin.close()
-            slow.wait(timeout=30)
-            out = slow.stdout.read()
-            assert not f.dead(), {n: f.log(n)[-1500:] for n in f.dead()}
+            f.children.stop("slow")  # SIGTERM: it says what it received
+            out = slow_log.read_text().split("subscribed", 1)[1]
+            assert not [n for n in f.dead() if n != "slow"], {n: f.log(n)[-1500:] for n in f.dead()}
         finally:
             sub.undeclare()
             gs.close()
-            if slow.poll() is None:
-                slow.kill()
     assert all(d is not None for _, d in answers), "a request without exactly one answer"
     accepted = [d for _, d in answers if d.accepted]
     busy = [d for _, d in answers if not d.accepted and d.reason.startswith("busy")]

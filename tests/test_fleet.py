@@ -210,9 +210,8 @@ def test_router_down_and_back_the_fleet_flies_on_and_reconnects(tmp_path):
         router.kill()
         router.wait(10)
         time.sleep(4.0)
-        f.procs["router"] = subprocess.Popen(
-            [sys.executable, "-m", "companion", "router", "--listen", f.router],
-            stdout=open(tmp_path / "router2.log", "w"), stderr=subprocess.STDOUT)
+        f.children.spawn("router", [sys.executable, "-m", "companion", "router", "--listen",
+                                    f.router], tmp_path / "router2.log")
         assert not [n for n in f.dead() if n != "router"]
         # A ground station connects once the new router listens (its start-up: a
         # process and its imports), then sees the vehicles reconnect.

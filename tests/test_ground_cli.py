@@ -3,14 +3,14 @@ command, fleet watch/plot in process, and `flatfield router` as a subprocess."""
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from companion.cli import main
+from companion.lab.processes import Children
 from test_bridge import SPEC, endpoint, running_vehicle, wait_for
 
 
@@ -79,13 +79,14 @@ def test_fleet_watch_once_and_plot(tmp_path, capsys):
 
 def test_router_subprocess_routes_a_push_and_stops_on_sigterm(tmp_path):
     ep = endpoint()
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "companion", "router", "--listen", ep],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env, cwd=os.path.dirname(os.path.dirname(__file__)))
-    try:
-        line = proc.stdout.readline()
-        assert "listening on" in line, line + proc.stderr.read()
+    log = tmp_path / "router.log"
+    with Children() as children:
+        proc = children.spawn("router", [sys.executable, "-m", "companion", "router",
+                                         "--listen", ep], log,
+                              cwd=Path(__file__).resolve().parent.parent)
+        # Its start-up (a process, zenoh's imports) on a busy machine: seconds.
+        wait_for(lambda: "listening on" in log.read_text() or proc.poll() is not None, 60.0)
+        assert "listening on" in log.read_text(), log.read_text()
         # A vehicle and a ground station that only know the router.
         with running_vehicle("uav1", connect=ep, mode="client") as (_, updates):
             good = tmp_path / "good.json"
@@ -93,10 +94,6 @@ def test_router_subprocess_routes_a_push_and_stops_on_sigterm(tmp_path):
             assert main(["field", "push", "uav1", str(good), "--connect", ep]) == 0
             assert wait_for(lambda: len(updates) == 1)
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=10)
-        assert proc.returncode == 0, err
-        assert "router stopped" in out
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+        proc.wait(10)
+    assert proc.returncode == 0, log.read_text()
+    assert "router stopped" in log.read_text()

@@ -11,6 +11,7 @@ import time
 
 import pytest
 
+from companion.lab.processes import Children
 from conftest import free_udp_port
 from sitl_plant.truth import COLUMNS
 
@@ -20,28 +21,23 @@ pytestmark = pytest.mark.timeout(60)
 def test_plant_process_streams_records_truth_and_exits_cleanly(tmp_path):
     mav = free_udp_port()
     truth = tmp_path / "truth.csv"
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+    log = tmp_path / "plant.log"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs, Children() as children:
         gcs.bind(("127.0.0.1", mav))
         gcs.settimeout(5.0)
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl_plant", "--vehicles", "2",
-             "--mavlink", f"udp://127.0.0.1:{mav}?local={free_udp_port()}",
-             "--natnet", f"127.0.0.1:{free_udp_port()}:1511", "--truth", str(truth)],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        try:
-            data, _ = gcs.recvfrom(2048)  # telemetry arrives where an offboard API listens
-            assert data[0] == 0xFD  # MAVLink 2
-            time.sleep(1.5)  # the file is flushed at least once a second
-            rows = list(csv.reader(truth.open()))
-            assert tuple(rows[0]) == COLUMNS and len(rows) > 50
-            assert {r[1] for r in rows[1:]} == {"1", "2"}
-            proc.send_signal(signal.SIGTERM)
-            out, err = proc.communicate(timeout=10)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
+        proc = children.spawn("plant", [
+            sys.executable, "-m", "sitl_plant", "--vehicles", "2",
+            "--mavlink", f"udp://127.0.0.1:{mav}?local={free_udp_port()}",
+            "--natnet", f"127.0.0.1:{free_udp_port()}:1511", "--truth", str(truth)], log)
+        data, _ = gcs.recvfrom(2048)  # telemetry arrives where an offboard API listens
+        assert data[0] == 0xFD  # MAVLink 2
+        time.sleep(1.5)  # the file is flushed at least once a second
+        rows = list(csv.reader(truth.open()))
+        assert tuple(rows[0]) == COLUMNS and len(rows) > 50
+        assert {r[1] for r in rows[1:]} == {"1", "2"}
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(10)
+    err = log.read_text()
     assert proc.returncode == 0, err
     assert "SIGTERM: stopping" in err and "plant stopped" in err
     assert "vehicle 2 (px4 profile)" in err
@@ -85,13 +81,11 @@ def test_the_plant_takes_the_realtime_scheduler_for_all_its_threads(tmp_path):
 
     assert PLANT_PRIORITY > Config().control.realtime_priority
     log = tmp_path / "plant.log"
-    with log.open("w") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl_plant", "--realtime", str(PLANT_PRIORITY),
-             "--mavlink", f"udp://127.0.0.1:{free_udp_port()}?local={free_udp_port()}",
-             "--natnet", "off", "--truth", str(tmp_path / "truth.csv")],
-            stdout=out, stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
+    with Children() as children:
+        proc = children.spawn("plant", [
+            sys.executable, "-m", "sitl_plant", "--realtime", str(PLANT_PRIORITY),
+            "--mavlink", f"udp://127.0.0.1:{free_udp_port()}?local={free_udp_port()}",
+            "--natnet", "off", "--truth", str(tmp_path / "truth.csv")], log)
         deadline = time.monotonic() + 30.0
         while "plant running" not in log.read_text() and time.monotonic() < deadline:
             assert proc.poll() is None, log.read_text()
@@ -99,9 +93,7 @@ def test_the_plant_takes_the_realtime_scheduler_for_all_its_threads(tmp_path):
         assert f"the plant runs under SCHED_FIFO {PLANT_PRIORITY}" in log.read_text()
         policies = [(os.sched_getscheduler(int(t)), os.sched_getparam(int(t)).sched_priority)
                     for t in os.listdir(f"/proc/{proc.pid}/task")]
-    finally:
-        proc.send_signal(signal.SIGTERM)
-        proc.wait(10)
+    # Stopped with SIGTERM on the way out of `children`.
     # Its BLAS threads from before the raise too, and the truth writer started after it.
     assert len(policies) >= 2 and set(policies) == {(os.SCHED_FIFO, PLANT_PRIORITY)}, policies
     assert proc.returncode == 0

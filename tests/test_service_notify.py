@@ -5,10 +5,9 @@ comes from the control loop; SIGTERM lands the vehicle, says STOPPING=1 and exit
 the flight log closed."""
 from __future__ import annotations
 
-import os
+import contextlib
 import signal
 import socket
-import subprocess
 import sys
 import time
 
@@ -16,6 +15,7 @@ import pytest
 
 from companion.config import config_from_dict, describe
 from companion.lab.demo import free_port
+from companion.lab.processes import Children
 from companion.adapters.flightlog import read_flight
 
 pytestmark = pytest.mark.timeout(120)
@@ -32,19 +32,17 @@ def test_companion_speaks_sd_notify_and_stops_orderly_on_sigterm(tmp_path):
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(sock_path)
     sock.settimeout(0.2)
-    env = dict(os.environ, NOTIFY_SOCKET=sock_path, WATCHDOG_USEC="1000000", MPLBACKEND="Agg")
-    env.pop("WATCHDOG_PID", None)
-    plant = subprocess.Popen([sys.executable, "-m", "sitl_plant", "--mavlink",
-                              f"udp://127.0.0.1:{ports['mavlink']}?local={ports['local']}",
-                              "--natnet", f"127.0.0.1:{ports['natnet']}:{ports['data']}"],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                             start_new_session=True)  # a group of its own, as a vehicle is
-    comp = subprocess.Popen([sys.executable, "-m", "companion", "companion", "--config",
-                             str(tmp_path / "uav1.toml")], env=env, stdout=subprocess.DEVNULL,
-                            stderr=open(tmp_path / "companion.log", "w"),
-                            start_new_session=True)  # a group of its own, as under systemd
+    env = {"NOTIFY_SOCKET": sock_path, "WATCHDOG_USEC": "1000000", "WATCHDOG_PID": None}
     messages: list[tuple[float, str]] = []
-    try:
+    # Each in a session of its own, as a vehicle's processes are and as systemd starts one.
+    with Children() as children, contextlib.closing(sock):
+        children.spawn("plant", [sys.executable, "-m", "sitl_plant", "--mavlink",
+                                 f"udp://127.0.0.1:{ports['mavlink']}?local={ports['local']}",
+                                 "--natnet", f"127.0.0.1:{ports['natnet']}:{ports['data']}"],
+                       tmp_path / "plant.log")
+        comp = children.spawn("companion", [sys.executable, "-m", "companion", "companion",
+                                            "--config", str(tmp_path / "uav1.toml")],
+                              tmp_path / "companion.log", env=env)
         t0 = time.monotonic()
         t_follow = sent_term = None
         while time.monotonic() - t0 < 60 and comp.poll() is None:
@@ -59,12 +57,6 @@ def test_companion_speaks_sd_notify_and_stops_orderly_on_sigterm(tmp_path):
                 sent_term = time.monotonic()
         assert sent_term is not None, (tmp_path / "companion.log").read_text()[-2000:]
         assert comp.wait(30) == 0, (tmp_path / "companion.log").read_text()[-2000:]
-    finally:
-        for p in (comp, plant):
-            if p.poll() is None:
-                p.kill()
-        plant.wait(10)
-        sock.close()
     texts = [m for _, m in messages]
     ready = [i for i, m in enumerate(texts) if m.startswith("READY=1")]
     assert len(ready) == 1, texts[:10]

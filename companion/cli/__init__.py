@@ -47,7 +47,16 @@ def main(argv: list[str] | None = None) -> int:
         module = importlib.import_module(module_name)
         module.add_arguments(parser)
         args = parser.parse_args(argv[1:])
-        return int(module.run(args) or 0)
+        try:
+            return int(module.run(args) or 0)
+        except KeyboardInterrupt as exc:
+            from companion.lab.processes import Stopped  # only a harness raises it
+
+            if not isinstance(exc, Stopped):
+                raise
+            # The harness has stopped what it started; it ends as a signal's end reads.
+            print(f"flatfield {argv[0]}: stopped by {exc}", file=sys.stderr)
+            return exc.exit_code
     build_parser().parse_args(argv)  # prints usage / help and exits
     return 2
 

@@ -107,13 +107,14 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
     from pathlib import Path
 
     from companion.config import config_from_dict
-    from companion.lab.demo import _spawn, _stop, free_port, plant_command
+    from companion.lab.demo import free_port, plant_command
+    from companion.lab.processes import Children
     from companion.service import CompanionService, run_service
     from companion.flight.values import FlightMode
 
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, Children() as children:
         p = {k: free_port() for k in ("mavlink", "local", "natnet", "data")}
-        plant = _spawn(plant_command(
+        children.spawn("plant", plant_command(
             "--mavlink", f"udp://127.0.0.1:{p['mavlink']}?local={p['local']}",
             "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}"), Path(tmp) / "plant.log")
         cfg = config_from_dict({
@@ -145,10 +146,8 @@ def measure_loop(follow_s: float, rate_hz: float = 500.0) -> dict:
                     return snap
             raise RuntimeError(f"the service stopped before following (exit {task.result()})")
 
-        try:
-            lateness, latency, compute, ticks, overruns = run_service(main())
-        finally:
-            _stop(plant)
+        # The service runs here: a signal cancels it (run_service), then the plant stops.
+        lateness, latency, compute, ticks, overruns = run_service(main())
     jitter = [x * 1e3 for x in lateness]
     return {"rate_hz": rate_hz, "follow_s": follow_s, "ticks": ticks,
             "achieved_hz": ticks / follow_s, "overruns": overruns,

@@ -20,7 +20,6 @@ import json
 import math
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -31,10 +30,12 @@ from pathlib import Path
 import numpy as np
 
 from companion.config import ZenohConfig, config_from_dict, describe
+from companion.lab.processes import Children
 from companion.lab.windows import SETTLE_S, tracking_figures
 from fields import paper
 
-__all__ = ["DemoOptions", "run_demo", "Truth", "read_truth", "free_port", "plant_command"]
+__all__ = ["DemoOptions", "run_demo", "Truth", "read_truth", "free_port", "plant_command",
+           "SERVICE_GRACE"]
 
 START_TIMEOUT = 60.0  # s: to take off and reach the field
 LAND_TIMEOUT = 30.0  # s
@@ -124,22 +125,10 @@ def plant_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "sitl_plant", "--realtime", str(PLANT_PRIORITY), *args]
 
 
-def _spawn(argv: list[str], logfile: Path) -> subprocess.Popen:
-    env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
-    f = open(logfile, "w")
-    return subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT, env=env,
-                            start_new_session=True)
-
-
-def _stop(p: subprocess.Popen, timeout: float = 20.0) -> int | None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        try:
-            p.wait(timeout)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait(5)
-    return p.returncode
+# s a service gets to end after SIGTERM before it is killed: its own landing
+# (flight.land_timeout, 30 s by default), then the autopilot's LAND taking over
+# (companion.service.HANDOVER_WAIT, 10 s).
+SERVICE_GRACE = 40.0
 
 
 async def _fly(opts: DemoOptions, ports: dict, procs: dict, tl: Timeline, log) -> str | None:
@@ -241,28 +230,29 @@ def run_demo(opts: DemoOptions, log=print) -> dict:
     cfg_path.write_text(describe(cfg))
     truth_path = out / "truth.csv"
     t0 = time.monotonic()
-    plant = _spawn(plant_command(
-        "--autopilot", opts.autopilot,
-        "--mavlink", f"udp://127.0.0.1:{ports['mavlink']}?local={ports['plant_local']}",
-        "--natnet", f"127.0.0.1:{ports['natnet']}:{ports['natnet_data']}",
-        "--truth", str(truth_path), "--seed", str(opts.seed)), out / "plant.log")
-    plant_t0 = time.monotonic()
-    companion = _spawn([sys.executable, "-m", "companion", "companion", "--config",
-                        str(cfg_path)], out / "companion.log")
-    log(f"plant ({opts.autopilot}) pid {plant.pid}, companion pid {companion.pid}; "
-        f"MAVLink udp 127.0.0.1:{ports['mavlink']}, NatNet 127.0.0.1:{ports['natnet']}, "
-        f"zenoh tcp/127.0.0.1:{ports['zenoh']}")
     tl = Timeline()
     error = None
-    try:
-        error = asyncio.run(_fly(opts, ports, {"plant": plant, "companion": companion}, tl, log))
-    except RuntimeError as exc:
-        error = str(exc)
-    finally:
-        rc_companion = _stop(companion)
-        rc_plant = _stop(plant)
+    # On the way out, as on a signal (companion.lab.processes), the last started stops
+    # first: the service lands, then the plant stops.
+    with Children() as children:
+        plant = children.spawn("plant", plant_command(
+            "--autopilot", opts.autopilot,
+            "--mavlink", f"udp://127.0.0.1:{ports['mavlink']}?local={ports['plant_local']}",
+            "--natnet", f"127.0.0.1:{ports['natnet']}:{ports['natnet_data']}",
+            "--truth", str(truth_path), "--seed", str(opts.seed)), out / "plant.log")
+        plant_t0 = time.monotonic()
+        companion = children.spawn("companion", [sys.executable, "-m", "companion", "companion",
+                                                 "--config", str(cfg_path)],
+                                   out / "companion.log", grace=SERVICE_GRACE)
+        log(f"plant ({opts.autopilot}) pid {plant.pid}, companion pid {companion.pid}; "
+            f"MAVLink udp 127.0.0.1:{ports['mavlink']}, NatNet 127.0.0.1:{ports['natnet']}, "
+            f"zenoh tcp/127.0.0.1:{ports['zenoh']}")
+        try:
+            error = asyncio.run(_fly(opts, ports, dict(children.procs), tl, log))
+        except RuntimeError as exc:
+            error = str(exc)
     summary = summarise(opts, out, truth_path, tl, plant_t0, time.monotonic() - t0, error,
-                        {"companion": rc_companion, "plant": rc_plant})
+                        {"companion": companion.returncode, "plant": plant.returncode})
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     figures(opts, out, truth_path, tl, plant_t0)
     log("")
@@ -382,6 +372,8 @@ def figures(opts: DemoOptions, out: Path, truth_path: Path, tl: Timeline, plant_
 
 
 def _open_viewer(path: Path) -> None:
+    # Not a child of the demo's (companion.lab.processes): the viewer is the user's, left
+    # open as the demo ends.
     with contextlib.suppress(OSError):
         subprocess.Popen(["xdg-open", str(path)], stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL)

@@ -17,10 +17,10 @@ caches, which the figures take in as the service's own wake-ups do.
 from __future__ import annotations
 
 import asyncio
-import multiprocessing
 import resource
 import select
 import socket
+import sys
 import time
 
 __all__ = ["measure", "format_table", "measure_floor"]
@@ -141,24 +141,25 @@ def _on_select(socks: _Sockets, rate_hz: float, seconds: float) -> float:
 def measure_floor(seconds: float = 20.0, rate_hz: float = 200.0) -> dict:
     """The floor on each loop: CPU % of one core over ``seconds`` after WARM_S of traffic,
     and the datagrams a second it received and sent."""
+    from companion.lab.processes import Children
+
     out = {"seconds": seconds, "rate_hz": rate_hz, "mocap_hz": MOCAP_HZ,
            "mavlink_hz": MAVLINK_HZ, "loops": {}}
-    for name, run in (("asyncio", _on_asyncio), ("select", _on_select)):
-        socks = _Sockets()
-        sender = multiprocessing.get_context("spawn").Process(
-            target=_send, args=(socks.ports(), WARM_S + seconds + 1.0), daemon=True)
-        sender.start()
-        try:
-            t0 = time.monotonic()
-            used = run(socks, rate_hz, seconds)
-            wall = time.monotonic() - t0
-        finally:
-            sender.join(5.0)
-            if sender.is_alive():
-                sender.kill()
-            socks.close()
-        out["loops"][name] = {"cpu_pct": 100.0 * used / seconds,
-                              **{f"{k}_per_s": v / wall for k, v in socks.counts.items()}}
+    with Children() as children:
+        for name, run in (("asyncio", _on_asyncio), ("select", _on_select)):
+            socks = _Sockets()
+            children.spawn("sender", [sys.executable, "-m", "companion.lab.floor",
+                                      *map(str, socks.ports()), str(WARM_S + seconds + 1.0)],
+                           None)  # its output, if any, is this process's
+            try:
+                t0 = time.monotonic()
+                used = run(socks, rate_hz, seconds)
+                wall = time.monotonic() - t0
+            finally:
+                children.stop("sender")
+                socks.close()
+            out["loops"][name] = {"cpu_pct": 100.0 * used / seconds,
+                                  **{f"{k}_per_s": v / wall for k, v in socks.counts.items()}}
     return out
 
 
@@ -175,3 +176,7 @@ def format_table(f: dict) -> str:
         lines.append(f"  {what}: CPU {r['cpu_pct']:.1f} % of one core; received "
                      f"{r['mocap_per_s']:.0f} + {r['mavlink_per_s']:.0f}/s, sent {r['sent_per_s']:.0f}/s")
     return "\n".join(lines)
+
+
+if __name__ == "__main__":  # the sender, a process of its own: mocap port, MAVLink port, s
+    _send((int(sys.argv[1]), int(sys.argv[2])), float(sys.argv[3]))

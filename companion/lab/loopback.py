@@ -11,16 +11,17 @@ from __future__ import annotations
 
 import contextlib
 import json
-import signal
 import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 from companion.config import config_from_dict, describe
-from companion.lab.demo import _spawn, _stop, free_port, plant_command
+from companion.lab.demo import SERVICE_GRACE, free_port, plant_command
+from companion.lab.processes import Children
 
 __all__ = ["Fleet", "fleet", "consecutive_ports", "Solo", "solo"]
 
@@ -58,7 +59,11 @@ def consecutive_ports(n: int) -> int:
 class Fleet:
     folder: Path
     router: str  # zenoh endpoint of the router
-    procs: dict = field(default_factory=dict)
+    children: Children  # a test may restart one: children.spawn(name, ...)
+
+    @property
+    def procs(self) -> Mapping[str, subprocess.Popen]:
+        return self.children.procs
 
     @property
     def truth(self) -> Path:
@@ -90,12 +95,13 @@ def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dic
         for s in (a, b, c):
             s.bind(("127.0.0.1", 0))
         natnet, data, router_port = a.getsockname()[1], b.getsockname()[1], c.getsockname()[1]
-    f = Fleet(folder, f"tcp/127.0.0.1:{router_port}")
+    children = Children()
+    f = Fleet(folder, f"tcp/127.0.0.1:{router_port}", children)
 
-    def spawn(name: str, argv: list[str]) -> None:
-        f.procs[name] = _spawn(argv, folder / f"{name}.log")
+    def spawn(name: str, argv: list[str], grace: float = 10.0) -> None:
+        children.spawn(name, argv, folder / f"{name}.log", grace=grace)
 
-    try:
+    with children:
         spawn("router", [sys.executable, "-m", "companion", "router", "--listen", f.router])
         spawn("plant", plant_command("--vehicles", str(n), "--physics-rate", str(physics_hz),
                                      "--mavlink", f"udp://127.0.0.1:{mav}?local={local}",
@@ -122,18 +128,13 @@ def fleet(folder: Path, specs: list[dict], *, rate_hz: float = 100.0, zenoh: dic
             cfg = config_from_dict(_merged(sections, config))
             (folder / f"{vid}.toml").write_text(describe(cfg))
             spawn(vid, [sys.executable, "-m", "companion", "companion", "--config",
-                        str(folder / f"{vid}.toml")])
-        yield f
-    finally:
-        companions = [p for name, p in f.procs.items() if name.startswith("uav")]
-        for p in companions:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in companions:
-            _stop(p, 40.0)
-        for name in ("plant", "router"):
-            if name in f.procs:
-                _stop(f.procs[name], 10.0)
+                        str(folder / f"{vid}.toml")], SERVICE_GRACE)
+        try:
+            yield f
+        finally:
+            # The services land together; then the plant and the router stop (on the
+            # way out of `children`, the last started first), as on a signal.
+            children.stop(*[name for name in f.procs if name.startswith("uav")])
 
 
 @dataclass
@@ -142,6 +143,7 @@ class Solo:
     ports: dict  # mavlink (the service's), local (the plant's), natnet, data
     plant: subprocess.Popen
     companion: subprocess.Popen
+    children: Children  # a test may start another: children.spawn(name, ...)
 
     @property
     def truth(self) -> Path:
@@ -165,14 +167,12 @@ def solo(folder: Path, config: dict | None = None, plant_args: tuple = (), *,
             "mocap": {"command_port": p["natnet"], "data_port": p["data"]},
             "zenoh": {"enabled": False}, "log": {"dir": str(folder / "flights")}}
     (folder / "uav1.toml").write_text(describe(config_from_dict(_merged(base, config))))
-    plant = _spawn(plant_command(
-        "--mavlink", f"udp://127.0.0.1:{mavlink_port or p['mavlink']}?local={p['local']}",
-        "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}",
-        "--truth", str(folder / "truth.csv"), *plant_args), folder / "plant.log")
-    comp = _spawn([sys.executable, "-m", "companion", "companion", "--config",
-                   str(folder / "uav1.toml")], folder / "companion.log")
-    try:
-        yield Solo(folder, p, plant, comp)
-    finally:
-        _stop(comp, 40.0)
-        _stop(plant, 10.0)
+    with Children() as children:  # on the way out the companion lands, then the plant stops
+        plant = children.spawn("plant", plant_command(
+            "--mavlink", f"udp://127.0.0.1:{mavlink_port or p['mavlink']}?local={p['local']}",
+            "--natnet", f"127.0.0.1:{p['natnet']}:{p['data']}",
+            "--truth", str(folder / "truth.csv"), *plant_args), folder / "plant.log")
+        comp = children.spawn("companion", [sys.executable, "-m", "companion", "companion",
+                                            "--config", str(folder / "uav1.toml")],
+                              folder / "companion.log", grace=SERVICE_GRACE)
+        yield Solo(folder, p, plant, comp, children)

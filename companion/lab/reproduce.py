@@ -25,7 +25,6 @@ import dataclasses
 import json
 import math
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +34,7 @@ import fields
 from companion.config import config_from_dict
 from companion.flight.core import limits_of
 from companion.flight.values import FlightMode
+from companion.lab.processes import worker_pool
 from companion.lab.windows import ON_CYCLE_M, SETTLE_S, tracking_figures
 from fields import paper
 
@@ -426,8 +426,8 @@ def run(out: Path, seed: int = 0, jobs: int = 2, log=print) -> list[Row]:
     log(f"flying {len(todo)} lockstep scenarios ({jobs} worker(s)); certified limit-cycle "
         f"speed {s_max:.2f} m/s")
     flown: dict[str, Flown] = {}
-    with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
-        for f in pool.map(fly, todo):
+    with worker_pool(max(1, jobs)) as pool:  # the workers end with this process
+        for f in pool.imap(fly, todo):
             flown[f.flight.name] = f
             log(f"  {f.flight.name:18s} {f.wall:5.1f} s" + (f"  failsafes: {f.failsafes}" if f.failsafes else ""))
     table = rows(flown, s_max, speeds)

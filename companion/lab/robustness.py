@@ -30,7 +30,6 @@ from __future__ import annotations
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -39,6 +38,7 @@ import fields
 from companion.config import config_from_dict
 from companion.flight.values import FlightMode
 from companion.lab.lockstep import LockstepSim, MocapModel
+from companion.lab.processes import worker_pool
 from companion.lab.windows import SETTLE_S, tracking_figures
 from fields import paper
 from sitl_plant.air import DRAUGHTY_HALL, STILL_AIR
@@ -154,8 +154,8 @@ def measure(quick: bool = False, vehicles: int | None = None, seed: int = 0, job
     if jobs <= 1:
         rows = [fly(c) for c in cases]
     else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            rows = list(pool.map(fly, cases, chunksize=1))
+        with worker_pool(jobs) as pool:  # the workers end with this process
+            rows = pool.map(fly, cases, chunksize=1)
     wall = time.perf_counter() - t0
     summaries = [_summarise(rows, p, a) for a in airs for p in profiles]
     drawn = [draw_vehicle(_vehicle_seed(seed, i), battery_hover_time=dur).summary()
