@@ -230,7 +230,9 @@ class CompanionService:
         # The attitude gains the owner tuned seed the attitude response (unread: a
         # middling prior, left to the data).
         gains = {name: await self.link.param_get(name) for name in self.flavour.attitude_gains}
-        self.core.set_autopilot(self.flavour, {k: v for k, v in gains.items() if v is not None})
+        gains = {k: v for k, v in gains.items() if v is not None}
+        self.flavour = self.flavour.with_gains(gains)  # PX4: our rates folded in with them
+        self.core.set_autopilot(self.flavour, gains)
         log.info("attitude response prior: %s", "; ".join(
             f"{m.axis} lag {m.lag * 1000:.0f} ms" for m in self.core.adapt.attitude.models))
         for msg_id, hz in STREAMS.items():

@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 __all__ = [
-    "quat_to_matrix", "quat_to_rows", "matrix_to_quat", "quat_multiply", "quat_conjugate", "quat_rotate",
+    "quat_to_matrix", "quat_to_rows", "matrix_to_quat", "quat_multiply", "quat_product", "quat_conjugate", "quat_rotate",
     "euler_to_quat", "euler_to_quat_parts", "quat_to_euler", "quat_to_euler_parts", "euler_to_matrix", "matrix_to_euler", "quat_normalize",
     "hat", "vee", "to_scipy", "from_scipy", "axis_angle_to_quat", "quat_to_rotvec",
 ]
@@ -40,12 +40,7 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a = np.asarray(a, dtype=float)
     b = np.asarray(b, dtype=float)
     if a.ndim == 1 and b.ndim == 1:  # one pair: plain floats beat numpy's per-call cost
-        aw, ax, ay, az = a.tolist()
-        bw, bx, by, bz = b.tolist()
-        return np.array([aw * bw - ax * bx - ay * by - az * bz,
-                         aw * bx + ax * bw + ay * bz - az * by,
-                         aw * by - ax * bz + ay * bw + az * bx,
-                         aw * bz + ax * by - ay * bx + az * bw])
+        return np.array(quat_product(a.tolist(), b.tolist()))
     aw, ax, ay, az = np.moveaxis(a, -1, 0)
     bw, bx, by, bz = np.moveaxis(b, -1, 0)
     return np.stack([
@@ -54,6 +49,17 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         aw * by - ax * bz + ay * bw + az * bx,
         aw * bz + ax * by - ay * bx + az * bw,
     ], axis=-1)
+
+
+def quat_product(a, b) -> tuple[float, float, float, float]:
+    """Hamilton product ``a * b`` of two quaternions given as four floats each, as floats
+    (the per-tick form: no numpy)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:

@@ -775,3 +775,26 @@ def test_datagrams_queued_while_the_loop_was_held_are_all_read_in_its_next_pass(
     first, second, rates = asyncio.run(main())
     assert first == len(burst) and rates[0] == pytest.approx(0.4)
     assert 0 < second <= _Datagrams.DRAIN + 1
+
+
+@pytest.mark.parametrize("rate", [0.985, 0.991, 1.0, 1.0 + 1e-4, 1.02])
+def test_boot_clock_follows_an_autopilot_clock_that_runs_at_its_own_pace(rate):
+    """A simulated autopilot keeps its own time: PX4 SIH in lockstep ran at 0.985-0.991
+    of the wall. Its attitude stream (50 Hz, link delays 1-4 ms) is mapped to the time
+    each report was sent, to within the fastest delay's 1 ms plus the jitter of the
+    buckets' minima, after the skew is measured (MIN_BUCKETS + 1 s), for two minutes.
+    Held to 100 ppm of drift, the mapping fell behind by 9-15 ms a second: 1.1-1.8 s after
+    two minutes."""
+    clock = BootClock()
+    rng = random.Random(7)
+    offset = 50.0  # the companion clock at the autopilot's boot
+    worst = 0.0
+    for k in range(6000):
+        stamp = 0.02 * k  # autopilot s
+        sent = offset + stamp / rate  # companion s
+        got = clock.local(stamp, sent + 0.001 + 0.003 * rng.random())
+        assert got <= sent + 0.004 + 1e-9  # never after it arrived
+        if stamp > BootClock.MIN_BUCKETS + 1.0:
+            worst = max(worst, abs(got - sent - 0.001))
+    assert worst < 0.002, worst
+    assert clock.skew == pytest.approx(1.0 / rate - 1.0, abs=2e-4)

@@ -10,6 +10,7 @@ import pytest
 
 import fields
 from companion.config import config_from_dict
+from companion.flight.autopilot import flavour
 from companion.flight.response import LEAD_BOUNDS, RATE_LOOP_LAG, AttitudeResponse, prior
 from companion.flight.values import FlightMode
 from companion.lab.lockstep import LockstepSim
@@ -149,6 +150,9 @@ class CircleFlight:
             params=(("MC_ROLL_P", gain), ("MC_PITCH_P", gain))))
         sim = LockstepSim(config_from_dict({}), fields.from_spec(paper.limit_cycle(1.4)),
                           profile="px4", plant=plant, keep_ticks=True)
+        # The attitude loop's own lag, our rates not folded in: as an autopilot whose
+        # gains were read wrong (prior_gain) would be flown.
+        sim.flavour = flavour("px4")
         sim.core.set_autopilot(sim.flavour, {"MC_ROLL_P": prior_gain, "MC_PITCH_P": prior_gain})
         self.rows, self.models = [], []
         self.t_follow = None

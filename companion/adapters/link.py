@@ -438,26 +438,70 @@ _new_object = object.__new__
 class BootClock:
     """Maps the autopilot's ``time_boot_ms`` stamps onto the companion clock: the
     offset is the least arrival-minus-stamp seen (the message that came fastest), let
-    to grow by DRIFT (two crystals part by up to 100 ppm); a stamp going back is a
-    reboot, and starts over. So a sample's time excludes the link's delay back to us,
-    which the attitude response must not count as the autopilot's."""
+    to grow by the clocks' measured skew plus DRIFT; a stamp going back is a reboot, and
+    starts over. So a sample's time excludes the link's delay back to us, which the
+    attitude response must not count as the autopilot's.
 
-    DRIFT = 1e-4  # s per s
+    The skew is measured: two crystals part by up to 100 ppm, but a simulated autopilot
+    keeps its own time -- PX4 SIH in lockstep ran at 0.985-0.991 of the wall, ArduPilot's
+    SITL slows on a loaded host -- and an offset held to 100 ppm there falls behind by
+    10 ms a second: half a minute in, every attitude report was stamped 0.3 s before it
+    was sent, and the attitude response identified from them led its command. The skew
+    is the Theil-Sen slope of the least arrival-minus-stamp of each BUCKET_S of stamps
+    over the last BUCKETS of them (robust to a bucket whose messages all came late, as
+    after the process was held)."""
+
+    DRIFT = 1e-4  # s per s of stamps: beyond the measured skew
+    BUCKET_S = 1.0  # s of autopilot time per bucket
+    BUCKETS = 10  # buckets the skew is measured over (a simulator's pace changes slowly)
+    MIN_BUCKETS = 4
+    MAX_SKEW = 0.05  # s per s: faster or slower than that, a clock is broken, not skewed
 
     def __init__(self) -> None:
         self._offset: float | None = None
-        self._last = (0.0, 0.0)  # (stamp, arrival) of the last sample
+        self._last = 0.0  # the last sample's stamp
+        self.skew = 0.0  # d(arrival - stamp)/d(stamp): 0.01 is an autopilot 1 % slow
+        self._intercept = 0.0  # the envelope's arrival - stamp at stamp 0 (s)
+        self._bucket: list | None = None  # [index, stamp, least offset] being filled
+        self._minima: collections.deque = collections.deque(maxlen=self.BUCKETS)
 
     def local(self, stamp: float, arrival: float) -> float:
         """Companion time (s) of an autopilot stamp (s since its boot) that arrived then."""
         off = arrival - stamp
-        last_stamp, last_arrival = self._last
-        if self._offset is None or stamp < last_stamp:
-            self._offset = off
+        if self._offset is None or stamp < self._last:
+            self._offset, self.skew, self._intercept, self._bucket = off, 0.0, 0.0, None
+            self._minima.clear()
         else:
-            self._offset = min(self._offset + self.DRIFT * (arrival - last_arrival), off)
-        self._last = (stamp, arrival)
+            grow = (self.skew + self.DRIFT) * (stamp - self._last)
+            # Not below the buckets' envelope either: before the skew was known the
+            # offset grew by DRIFT alone, and would never catch up.
+            floor = self._intercept + self.skew * stamp if self._minima else -math.inf
+            self._offset = min(max(self._offset + grow, floor), off)
+        self._last = stamp
+        self._note(stamp, off)
         return stamp + self._offset
+
+    def _note(self, stamp: float, off: float) -> None:
+        index = int(stamp // self.BUCKET_S)
+        b = self._bucket
+        if b is not None and b[0] == index:
+            if off < b[2]:
+                b[1], b[2] = stamp, off
+            return
+        if b is not None:
+            self._minima.append((b[1], b[2]))
+            if len(self._minima) >= self.MIN_BUCKETS:
+                m = list(self._minima)
+                slopes = sorted((o2 - o1) / (s2 - s1) for i, (s1, o1) in enumerate(m)
+                                for s2, o2 in m[i + 1:] if s2 > s1)
+                if slopes:
+                    mid = slopes[len(slopes) // 2]
+                    self.skew = min(max(mid, -self.MAX_SKEW), self.MAX_SKEW)
+                    icpt = sorted(o - self.skew * s for s, o in m)
+                    self._intercept = icpt[len(icpt) // 2]
+            else:
+                self._intercept = min(o - self.skew * s for s, o in self._minima)
+        self._bucket = [index, stamp, off]
 
 
 class _Datagrams(asyncio.DatagramProtocol):

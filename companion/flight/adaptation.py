@@ -54,7 +54,7 @@ class Adaptation:
             gains = {"forward": c.kr[1], "lateral": c.kr[0]}
         else:
             gains = {axis: (params or {}).get(name) for axis, name in zip(AXES, flavour.attitude_gains)}
-        self.attitude.set_prior(prior(flavour.rate_feedforward.get(form, False), gains))
+        self.attitude.set_prior(prior(flavour.takes_rates(form), gains))
         self._take_lead()
         if form is SetpointForm.RATES:
             self._take_attitude_gain()

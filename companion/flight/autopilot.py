@@ -4,6 +4,14 @@
   setpoint stream has run for a second; it takes quaternion + thrust (``type_mask`` 7,
   or 3 to use the body yaw rate as feed-forward) or body rates + thrust (128), never
   both (mask 0 publishes both branches in PX4 >= 1.15). Thrust is normalized collective.
+  Its attitude loop (mc_att_control ``AttitudeControl::update``) is a P law, rate
+  setpoint ``P * 2 imag(q^-1 q_d)`` per body axis (MC_ROLL_P, MC_PITCH_P), and takes no
+  roll or pitch rate from the message: the attitude then follows its target a first-
+  order lag 1/P behind (0.25 s at the SIH airframe's P = 4), whatever the target's
+  rates. With the gains read, :meth:`Flavour.wire` folds our body rates into the
+  quaternion sent, ``q_d * [sqrt(1 - |e|^2), e]`` with ``e = w / (2 P)`` on roll and
+  pitch: at q = q_d the law then commands exactly ``w``, and off it ``P err + w``, the
+  rate feed-forward ArduPilot takes natively (mask 0).
 * ArduPilot Copter: honoured in GUIDED (4) / GUIDED_NOGPS (20); quaternion plus all
   three body rates as feed-forward (mask 0) or rates only (128); mixed rate bits,
   THROTTLE_IGNORE and non-unit quaternions are rejected; thrust is a climb rate unless
@@ -17,9 +25,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from companion.flight.values import Setpoint, SetpointForm
+from fields.rotation import quat_product
 
 __all__ = ["Flavour", "PX4", "ARDUPILOT", "flavour", "MAV_CMD_DO_SET_MODE",
            "MAV_CMD_COMPONENT_ARM_DISARM", "MAV_CMD_NAV_LAND"]
@@ -50,6 +61,10 @@ class Flavour:
     # The autopilot's attitude gains (1/s), forward (pitch) and lateral (roll) axes:
     # read at preflight to seed the attitude response.
     attitude_gains: tuple = ()
+    # Whether the rates are folded into the quaternion of the attitude form (PX4), and
+    # the gains they are folded with once read: (roll P, pitch P) in 1/s (with_gains).
+    folds_rates: bool = False
+    fold_gains: tuple | None = None
 
     def __post_init__(self) -> None:
         # wire()'s per-tick lookup by identity: hashing an enum member for the dict is a
@@ -58,6 +73,22 @@ class Flavour:
 
     def type_mask(self, form: SetpointForm) -> int:
         return self.masks[form]
+
+    def with_gains(self, gains: Mapping[str, float | None]) -> "Flavour":
+        """This flavour once its ``attitude_gains`` were read (name -> value; None or
+        missing: unread): a PX4 that folds the rates needs both gains, finite and above
+        0.5 1/s (below, a rate folded in is a tilt of more than the rate's own second)."""
+        if not self.folds_rates:
+            return self
+        pitch, roll = (gains.get(n) for n in self.attitude_gains)
+        ok = all(g is not None and math.isfinite(g) and g > 0.5 for g in (roll, pitch))
+        return dataclasses.replace(self, fold_gains=(float(roll), float(pitch)) if ok else None)
+
+    def takes_rates(self, form: SetpointForm) -> bool:
+        """Whether the autopilot's attitude loop gets our body rates as feed-forward in
+        ``form`` (natively, or folded into the quaternion)."""
+        return self.rate_feedforward.get(form, False) or (
+            form is SetpointForm.ATTITUDE and self.fold_gains is not None)
 
     def wire(self, sp: Setpoint, q_now) -> tuple[int, tuple, tuple, float]:
         """SET_ATTITUDE_TARGET fields (type_mask, q, body_rates, thrust) for setpoint sp,
@@ -69,10 +100,13 @@ class Flavour:
             # ArduPilot clamps its divisor at 0.1 and fades the boost out beyond 84 deg.
             thrust *= min(1.0, max(cos_tilt, 0.1))
         form = sp.form
+        q = sp.q
+        if self.fold_gains is not None and form is SetpointForm.ATTITUDE:
+            q = _fold(q, sp.body_rates, self.fold_gains)
         for f, mask in self._wire_masks:
             if f is form:
-                return mask, sp.q, sp.body_rates, thrust
-        return self.masks[form], sp.q, sp.body_rates, thrust  # KeyError for a form not here
+                return mask, q, sp.body_rates, thrust
+        return self.masks[form], q, sp.body_rates, thrust  # KeyError for a form not here
 
     def in_offboard(self, custom_mode: int) -> bool:
         return self.mode_of(custom_mode) in self.offboard_modes
@@ -108,7 +142,7 @@ PX4 = Flavour("px4", (6,), 6.0,
                # 0 horizontal position, 1 vertical position, 3 yaw (params_external_vision.yaml).
                "EKF2_EV_CTRL": (11, "EKF2 must fuse the mocap position and yaw")},
               rate_feedforward={SetpointForm.ATTITUDE: False, SetpointForm.RATES: True},
-              attitude_gains=("MC_PITCH_P", "MC_ROLL_P"))
+              attitude_gains=("MC_PITCH_P", "MC_ROLL_P"), folds_rates=True)
 ARDUPILOT = Flavour("ardupilot", (4, 20), 20.0,
                     {SetpointForm.ATTITUDE: 0, SetpointForm.RATES: 128},
                     {"GUID_OPTIONS": (8, "bit 3: SET_ATTITUDE_TARGET thrust is thrust, not climb rate"),
@@ -124,6 +158,18 @@ ARDUPILOT = Flavour("ardupilot", (4, 20), 20.0,
                     angle_boost=True,
                     rate_feedforward={SetpointForm.ATTITUDE: True, SetpointForm.RATES: True},
                     attitude_gains=("ATC_ANG_PIT_P", "ATC_ANG_RLL_P"))
+
+
+# rad: half the largest roll/pitch error a folded rate may add (a rate of 2 rad/s at P = 4
+# is 0.25): beyond, the law's sin(angle/2) departs from the angle by more than 1 %.
+FOLD_MAX = 0.25
+
+
+def _fold(q, rates, gains) -> tuple:
+    """q * [sqrt(1 - |e|^2), e_x, e_y, 0], e = (p / 2 P_roll, q / 2 P_pitch) (module doc)."""
+    ex = min(max(0.5 * rates[0] / gains[0], -FOLD_MAX), FOLD_MAX)
+    ey = min(max(0.5 * rates[1] / gains[1], -FOLD_MAX), FOLD_MAX)
+    return quat_product(q, (math.sqrt(1.0 - ex * ex - ey * ey), ex, ey, 0.0))
 
 
 def flavour(name_or_autopilot) -> Flavour:

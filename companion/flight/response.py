@@ -62,6 +62,9 @@ SETTLED_CHANGE = 0.005  # s: a lag that moved less over them has settled
 LEAD_BOUNDS = ((-0.05, 0.6), (-0.05, 0.25))
 # s: the rate loop and the motors, for the prior only (a small quadrotor's 20-60 ms).
 RATE_LOOP_LAG = 0.04
+# s: a prior from the autopilot's gains leaves the rate loop and the motors unknown:
+# 20-120 ms where RATE_LOOP_LAG says 40.
+READ_TRUST = 0.08
 # The thrust path: commanded specific thrust to the accelerometer's (m/s^2).
 MOTOR_LAG = 0.04  # s: motor and ESC time constant, prior only
 THRUST_NOISE = 0.05  # m/s^2: a filtered sample's residual (vibration, gusts)
@@ -83,6 +86,12 @@ class AxisPrior:
     g1: float  # s
     g2: float  # s^2
     why: str = ""
+    # s: how far the identified lag may move the lead from the prior's (None: as far as
+    # LEAD_BOUNDS). A prior from the autopilot's own gains knows its attitude loop; the
+    # data then only refine the rest (rate loop, motors): in closed loop a fit's lag can
+    # run off with the feedback's own correlations (seen on PX4 SIH: 0.6-1.8 s where the
+    # truth showed 0.02), and a lead that follows it made the loop ring at the tilt limit.
+    trust: float | None = None
 
 
 @dataclass(frozen=True)
@@ -147,11 +156,12 @@ def prior(rate_feedforward: bool, gains: Mapping[str, float | None]) -> tuple[Ax
             out.append(AxisPrior(0.0 if rate_feedforward else -0.2, 0.0,
                                  "attitude gain unknown"))
         elif rate_feedforward:
-            out.append(AxisPrior(0.0, -d / k, f"attitude gain {k:g} 1/s with rate feed-forward"))
+            out.append(AxisPrior(0.0, -d / k, f"attitude gain {k:g} 1/s with rate feed-forward",
+                                 READ_TRUST))
         else:
             tau = 1.0 / k
             out.append(AxisPrior(-(tau + d), tau * tau + tau * d + 0.5 * d * d,
-                                 f"attitude gain {k:g} 1/s, no rate feed-forward"))
+                                 f"attitude gain {k:g} 1/s, no rate feed-forward", READ_TRUST))
     return out[0], out[1]
 
 
@@ -253,8 +263,9 @@ class ResponseFit:
 
     def _build_models(self) -> tuple:
         return tuple(AxisModel(name, f.theta[0], f.theta[1], f.theta[2], math.sqrt(f.res2),
-                               self._noise * math.sqrt(f.var_g1()), self.samples, self.bounds)
-                     for name, f in zip(self.axes, self._fits))
+                               self._noise * math.sqrt(f.var_g1()), self.samples,
+                               _trusted(self.bounds, p))
+                     for name, f, p in zip(self.axes, self._fits, self.priors))
 
     def newly_settled(self) -> list:
         """Axes whose lag has just settled (each reported once): it moved less than
@@ -269,6 +280,15 @@ class ResponseFit:
                 out.append(m)
             self._checked[i] = m.lag
         return out
+
+
+def _trusted(bounds: tuple, p: AxisPrior) -> tuple:
+    """``bounds`` ((l1 low, high), (l2 low, high)) narrowed to the prior's trust."""
+    if p.trust is None:
+        return bounds
+    (lo, hi), l2 = bounds
+    l1 = -p.g1
+    return (max(lo, min(hi, l1 - p.trust)), min(hi, max(lo, l1 + p.trust))), l2
 
 
 class _Axis:

@@ -75,10 +75,11 @@ class LockstepSim:
         self.cfg = cfg
         self.core = FlightCore(cfg, field_)
         self.plant = plant or Vehicle(profile=profile, position=tuple(start))
-        self.flavour = flavour(profile)
         # As the service's preflight reads them from the autopilot.
-        self.core.set_autopilot(self.flavour, {n: self.plant.params[n] for n in
-                                               self.flavour.attitude_gains if n in self.plant.params})
+        gains = {n: self.plant.params[n] for n in flavour(profile).attitude_gains
+                 if n in self.plant.params}
+        self.flavour = flavour(profile).with_gains(gains)
+        self.core.set_autopilot(self.flavour, gains)
         # What the service's preflight sets on the autopilot (e.g. ArduPilot's GUID_OPTIONS
         # 8, thrust as thrust): a range keeps the plant's value if inside, else its low end.
         for name, (want, _) in self.flavour.required_params.items():
