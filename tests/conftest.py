@@ -40,7 +40,8 @@ REALTIME_LANES = {
     **dict.fromkeys(("test_bringup.py", "test_faults.py", "test_plant_mavlink.py",
                      "test_security.py", "test_service_notify.py"), "flights-a"),
     **dict.fromkeys(("test_e2e.py", "test_faults_zenoh.py", "test_fleet.py",
-                     "test_landing_flights.py", "test_processes.py", "test_soak.py"),
+                     "test_landing_flights.py", "test_processes.py", "test_soak.py",
+                     "test_sitl.py"),
                     "flights-b"),
     **dict.fromkeys(("test_bridge.py", "test_flightlog.py", "test_link.py", "test_mocap.py",
                      "test_plant_cli.py", "test_plant_mavsdk.py", "test_plant_natnet.py",
@@ -84,6 +85,8 @@ def pytest_runtest_setup(item):
 def pytest_configure(config):
     config.addinivalue_line("markers", f"{LOCKSTEP_MARK}: starts nothing on a clock (not in "
                             "its file's real-time lane)")
+    config.addinivalue_line("markers", "sitl: flies a real autopilot's SITL (skipped where "
+                            "FLATFIELD_PX4_SITL / FLATFIELD_ARDUPILOT_SITL name no binary)")
 
 
 @pytest.hookimpl(tryfirst=True)

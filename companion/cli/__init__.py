@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "fleet": ("companion.cli.fleet", "watch every vehicle (table) or plot their tracks"),
     "router": ("companion.cli.router", "run a zenoh router for a fleet (zenoh's own router)"),
     "demo": ("companion.cli.demo", "a demo flight on the bundled plant, with plots and a summary"),
+    "sitl": ("companion.cli.sitl", "a flight on a real autopilot's SITL (PX4 SIH, ArduCopter)"),
     "companion": ("companion.cli.companion", "run the flight service for one vehicle"),
     "reproduce": ("companion.cli.reproduce", "the paper's simulations in lockstep: figures and a table"),
     "fuzz": ("companion.cli.fuzz", "bounded fuzzing of every input surface (NatNet, MAVLink, fields, config, zenoh)"),

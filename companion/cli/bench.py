@@ -21,6 +21,7 @@ TARGETS = {  # name -> (module, options for its measure())
     "soak": ("companion.lab.bench", {"what": "soak"}),
     "soak-realtime": ("companion.lab.bench", {"what": "soak_realtime"}),
     "robustness": ("companion.lab.robustness", {}),
+    "sitl": ("companion.lab.sitl_bench", {}),
 }
 
 
@@ -33,6 +34,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="robustness: random vehicles per autopilot profile (default 50)")
     parser.add_argument("--seed", type=int, metavar="S",
                         help="robustness: seed of the vehicles drawn (default 0)")
+    sitl = parser.add_argument_group("sitl")
+    sitl.add_argument("--autopilot", choices=("px4", "ardupilot"), help="sitl: which SITL")
+    sitl.add_argument("--binary", metavar="PATH", help="sitl: the SITL executable")
+    sitl.add_argument("--param", action="append", metavar="NAME[+NAME]=V1[,V2]",
+                      help="sitl: a tuning swept, one flight per value (repeatable)")
+    sitl.add_argument("--flights", type=int, metavar="N", help="sitl: flights per tuning (default 1)")
+    sitl.add_argument("--busy", type=int, metavar="K",
+                      help="sitl: of them, the last K with one core kept busy (default 0)")
+    sitl.add_argument("--form", choices=("attitude", "rates"), help="sitl: setpoint form")
+    sitl.add_argument("--seconds", type=float, help="sitl: of field following per flight (60)")
+    sitl.add_argument("--out", metavar="DIR", help="sitl: where the flights go (sitl-bench)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -41,7 +53,8 @@ def run(args: argparse.Namespace) -> int:
     options = dict(options)
     params = inspect.signature(module.measure).parameters
     any_keyword = any(p.kind is p.VAR_KEYWORD for p in params.values())
-    for opt in ("vehicles", "seed"):
+    for opt in ("vehicles", "seed", "autopilot", "binary", "param", "flights", "busy", "form",
+                "seconds", "out"):
         value = getattr(args, opt, None)
         if value is None:
             continue
