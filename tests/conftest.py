@@ -28,6 +28,9 @@ import pytest
 # workers, the lockstep tests after the lanes, 574.1 s with one core busy; three
 # workers, 408.7 s busy and 357.9 s idle with the fleet flights alone on the machine
 # (each other real-time test waiting for them), 327.6 s idle beside the other lane.
+# With the harnesses' signal tests (test_processes.py, 66 s) the lanes summed, idle:
+# flights-a 306 s, flights-b 448 s, realtime 69 s, so test_soak.py (31 s) moved to
+# flights-a.
 # (A third worker once starved the flights of busy runs, each a mocap coasting hold or
 # a plant behind real time: a service starved for a while then took its queued mocap
 # frames for a step of Motive's clock and read them 65 at a time;
@@ -38,10 +41,9 @@ import pytest
 FLIGHT_LANES = ("flights-a", "flights-b")
 REALTIME_LANES = {
     **dict.fromkeys(("test_bringup.py", "test_faults.py", "test_plant_mavlink.py",
-                     "test_security.py", "test_service_notify.py"), "flights-a"),
+                     "test_security.py", "test_service_notify.py", "test_soak.py"), "flights-a"),
     **dict.fromkeys(("test_e2e.py", "test_faults_zenoh.py", "test_fleet.py",
-                     "test_landing_flights.py", "test_processes.py", "test_soak.py",
-                     "test_sitl.py"),
+                     "test_landing_flights.py", "test_processes.py", "test_sitl.py"),
                     "flights-b"),
     **dict.fromkeys(("test_bridge.py", "test_flightlog.py", "test_link.py", "test_mocap.py",
                      "test_plant_cli.py", "test_plant_mavsdk.py", "test_plant_natnet.py",

@@ -18,6 +18,7 @@ from companion.config import Config, ConfigError, config_from_dict
 from companion.lab.demo import SERVICE_GRACE, _clock_offset, free_port, read_truth
 from companion.adapters.flightlog import read_flight
 from companion.lab.loopback import solo
+from companion.lab.windows import SETTLE_S
 from realtime import STALL_S, wait_for_mode
 
 # Faults the test injects start once the service is on the limit cycle: 2 s after it
@@ -648,7 +649,12 @@ def test_mocap_clock_jumps_and_frame_restart_do_not_disturb_the_flight(clock_jum
     # Counted over the whole flight (reported at the stop); the loss sends no frame.
     poses = [e.fields for e in rec.events if e.kind == "stop" and "poses" in e.fields][-1]["poses"]
     assert poses["duplicate"] + poses["out_of_order"] < 5, poses
-    tw = (truth.t > T_FAULT - 1.0) & (truth.t < T_FAULT + 5.0)
+    # From FOLLOW + SETTLE_S at the earliest: on a loaded machine the start-up can take
+    # the entry's transient past T_FAULT - 1 (measured: 62 mm and falling at 12 s).
+    t_follow = min(e.t for e in rec.events if e.kind == "transition"
+                   and e.fields.get("new") == "follow") - t0
+    assert t_follow < T_FAULT, t_follow  # the jumps come while it follows
+    tw = (truth.t > max(T_FAULT - 1.0, t_follow + SETTLE_S)) & (truth.t < T_FAULT + 5.0)
     rad = radial_error(truth.position[tw])
     print(f"longest flight-log gap {_log_gap(rec, -math.inf, t0 + T_LOSS) * 1e3:.1f} ms; mocap clock jumps: poses {poses}; radial max {np.abs(rad).max() * 1e3:.1f} mm, "
           f"longest pose gap {rec.est_age[w].max() * 1e3:.0f} ms")

@@ -23,8 +23,10 @@ from companion.lab.demo import SERVICE_GRACE
 from companion.lab.processes import Children
 from test_bridge import wait_for
 
-# A started Python child is up within this on a busy 2-core machine at nice 19 (the
-# lockstep worker's): its interpreter and our imports, about 0.3 s idle.
+# A started Python child is up within this on a busy 2-core machine: its interpreter
+# and our imports, about 0.3 s idle. The tests that start processes run in their lane
+# at the normal priority: at nice 19 (the lockstep worker's) beside two busy cores a
+# harness took 30-37 s to start and stop its four children, and once missed this.
 START_S = 30.0
 # A process sent SIGKILL (by a stop, or by the kernel as its parent died) is gone once
 # it is next scheduled: milliseconds; this leaves a loaded 2-core machine its seconds.
@@ -125,7 +127,6 @@ def _kill_all(mark: str) -> None:
         os.kill(pid, signal.SIGKILL)
 
 
-@pytest.mark.lockstep
 @pytest.mark.timeout(60)
 def test_a_stop_ends_the_child_and_what_it_left_behind(tmp_path):
     log = tmp_path / "parent.log"
@@ -145,7 +146,6 @@ def test_a_stop_ends_the_child_and_what_it_left_behind(tmp_path):
                 os.kill(grandchild, signal.SIGKILL)
 
 
-@pytest.mark.lockstep
 @pytest.mark.timeout(60)
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGHUP],
                          ids=lambda s: signal.Signals(s).name)
@@ -162,7 +162,6 @@ def test_a_signal_stops_the_children_last_started_first(tmp_path, sig):
                       ["plant", "end"]], events
 
 
-@pytest.mark.lockstep
 @pytest.mark.timeout(60)
 def test_a_second_signal_cuts_the_grace_short(tmp_path):
     with _harness(tmp_path, "stubborn") as (h, mark, _):
@@ -176,7 +175,6 @@ def test_a_second_signal_cuts_the_grace_short(tmp_path):
         assert wait_for(lambda: not _marked(mark), GONE_S), _marked(mark)
 
 
-@pytest.mark.lockstep
 @pytest.mark.timeout(60)
 def test_a_killed_harness_takes_its_children_and_workers_with_it(tmp_path):
     with _harness(tmp_path, "recorders") as (h, mark, record):

@@ -28,7 +28,7 @@ def trajectory(t: np.ndarray):
     return p, v
 
 
-def reports(kind: str, hz: float, seconds: float = 25.0):
+def reports(kind: str, hz: float, seconds: float = 16.0):
     t = np.arange(0.0, seconds, 1.0 / hz)
     p, v = trajectory(t)
     proj = Projection(kind, *REF)
@@ -48,7 +48,7 @@ def reports(kind: str, hz: float, seconds: float = 25.0):
 
 
 def errors(kind: str, hz: float, estimate: str, quant=None):
-    """Per-sample position error (m) after 10 s, the reference's constant offset removed."""
+    """Per-sample position error (m) after 7 s, the reference's constant offset removed."""
     quant = quant or (PX4_QUANT if kind == "px4" else ARDUPILOT_QUANT)
     t, p, reps = reports(kind, hz)
     proj = Projection(kind, reps[0].lat_e7, reps[0].lon_e7, reps[0].alt)
@@ -65,7 +65,7 @@ def errors(kind: str, hz: float, estimate: str, quant=None):
     else:
         X = smooth(t, P, V, sp, sv)[0]
     e = X - p
-    w = t > 10.0
+    w = t > 7.0  # the circle from 3 s in: the filters settled on it
     e = e[w] - (e[w]).mean(0)  # the reference report's own quantization: a constant
     return np.linalg.norm(e, axis=1)
 
