@@ -58,9 +58,13 @@ time.sleep(60)
 # A harness: two recorders (or, with "stubborn", a child that ignores SIGTERM and has a
 # minute's grace) and a worker pool; exits as the command line does on a Stopped.
 HARNESS = """
-import sys, time
+import signal, sys, time
 from companion.lab.processes import Children, Stopped, worker_pool
 record, kind = sys.argv[1], sys.argv[2]
+# As started from a terminal: a background job (a CI runner's, `cmd &`) inherits SIGINT
+# ignored, and a harness keeps a signal it was told to ignore.
+signal.signal(signal.SIGINT, signal.default_int_handler)
+signal.signal(signal.SIGHUP, signal.SIG_DFL)
 try:
     with Children() as children, worker_pool(2) as pool:
         pool.map_async(time.sleep, [60, 60])
