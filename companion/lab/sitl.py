@@ -411,7 +411,7 @@ def fly(opts: SitlOptions, children, log=print) -> dict:
                           out / "companion.log", grace=LAND_TIMEOUT)
     error = None
     t_follow = t_end = None
-    rc = None
+    rc = stopped = None
     try:
         while time.monotonic() - t0 < FOLLOW_TIMEOUT:
             for name, p in (("companion", comp), ("SITL", sitl_proc)):
@@ -437,6 +437,8 @@ def fly(opts: SitlOptions, children, log=print) -> dict:
     except RuntimeError as exc:
         error = str(exc)
         log(f"flight FAILED: {error}")
+    except KeyboardInterrupt as exc:  # a signal (processes.Stopped): what flew is kept
+        error, stopped = f"stopped by {exc}", exc
     finally:
         children.stop(comp)  # SIGTERM: the service lands and disarms
         rc = comp.returncode
@@ -451,6 +453,8 @@ def fly(opts: SitlOptions, children, log=print) -> dict:
         np.savez_compressed(out / "truth.npz", **rec)
     s = summarise(opts, rec, out, t_follow, t_end, error, rc, time.monotonic() - t0)
     (out / "summary.json").write_text(json.dumps(s, indent=2, default=float))
+    if stopped is not None:
+        raise stopped
     return s
 
 
