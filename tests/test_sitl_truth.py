@@ -36,13 +36,13 @@ def reports(kind: str, hz: float, seconds: float = 16.0):
     for k in range(len(t)):
         lat, lon, alt = proj.geodetic(*p[k])
         if kind == "px4":  # HIL_STATE_QUATERNION: C casts, toward zero
-            out.append(Report(t[k], int(lat), int(lon), int(alt * 1e3) * 1e-3,
+            out.append(Report(int(lat), int(lon), int(alt * 1e3) * 1e-3,
                               tuple(np.trunc(v[k] * 100.0) / 100.0), (1, 0, 0, 0), (0, 0, 0)))
         else:  # SIM_STATE: a truncated offset from the origin of the last whole second
             o_lat, o_lon, _ = proj.geodetic(*trajectory(np.array([math.floor(t[k])]))[0][0])
             lat_i = int(o_lat) + int(lat - int(o_lat))
             lon_i = int(o_lon) + int(lon - int(o_lon))
-            out.append(Report(t[k], lat_i, lon_i, int(alt * 100.0) * 0.01, tuple(v[k]),
+            out.append(Report(lat_i, lon_i, int(alt * 100.0) * 0.01, tuple(v[k]),
                               (1, 0, 0, 0), (0, 0, 0)))
     return t, p, out
 
@@ -52,7 +52,7 @@ def errors(kind: str, hz: float, estimate: str, quant=None):
     quant = quant or (PX4_QUANT if kind == "px4" else ARDUPILOT_QUANT)
     t, p, reps = reports(kind, hz)
     proj = Projection(kind, reps[0].lat_e7, reps[0].lon_e7, reps[0].alt)
-    P, V = (np.array(a) for a in zip(*(dequantize(r, proj, quant) for r in reps)))
+    P, V = (np.array(a) for a in zip(*(dequantize(r.lat_e7, r.lon_e7, r.alt, r.v, proj, quant) for r in reps)))
     sp, sv = quant.position_sigma(proj), quant.velocity_sigma()
     if estimate == "raw":
         X = P

@@ -461,7 +461,8 @@ class BootClock:
         self._offset: float | None = None
         self._last = 0.0  # the last sample's stamp
         self.skew = 0.0  # d(arrival - stamp)/d(stamp): 0.01 is an autopilot 1 % slow
-        self._intercept = 0.0  # the envelope's arrival - stamp at stamp 0 (s)
+        # The envelope's arrival - stamp at stamp 0 (s); -inf until the skew is measured.
+        self._intercept = -math.inf
         self._bucket: list | None = None  # [index, stamp, least offset] being filled
         self._minima: collections.deque = collections.deque(maxlen=self.BUCKETS)
 
@@ -469,13 +470,13 @@ class BootClock:
         """Companion time (s) of an autopilot stamp (s since its boot) that arrived then."""
         off = arrival - stamp
         if self._offset is None or stamp < self._last:
-            self._offset, self.skew, self._intercept, self._bucket = off, 0.0, 0.0, None
+            self._offset, self.skew, self._intercept, self._bucket = off, 0.0, -math.inf, None
             self._minima.clear()
         else:
             grow = (self.skew + self.DRIFT) * (stamp - self._last)
             # Not below the buckets' envelope either: before the skew was known the
             # offset grew by DRIFT alone, and would never catch up.
-            floor = self._intercept + self.skew * stamp if self._minima else -math.inf
+            floor = self._intercept + self.skew * stamp
             self._offset = min(max(self._offset + grow, floor), off)
         self._last = stamp
         self._note(stamp, off)
@@ -499,8 +500,6 @@ class BootClock:
                     self.skew = min(max(mid, -self.MAX_SKEW), self.MAX_SKEW)
                     icpt = sorted(o - self.skew * s for s, o in m)
                     self._intercept = icpt[len(icpt) // 2]
-            else:
-                self._intercept = min(o - self.skew * s for s, o in self._minima)
         self._bucket = [index, stamp, off]
 
 

@@ -372,6 +372,7 @@ def measure_cpu(seconds: float, rates=(200.0, 500.0)) -> dict:
     from pathlib import Path
 
     from companion.lab.loopback import fleet
+    from companion.lab.windows import follow_time
     from companion.service import LOOP_REPORT_S
     from fields.paper import limit_cycle
 
@@ -385,7 +386,7 @@ def measure_cpu(seconds: float, rates=(200.0, 500.0)) -> dict:
                 t_follow, deadline = None, time.monotonic() + 90.0
                 while t_follow is None and time.monotonic() < deadline and not f.dead():
                     time.sleep(0.5)
-                    t_follow = _follow_time(folder / "flights")
+                    t_follow = follow_time(folder / "flights")
                 if t_follow is None:
                     raise RuntimeError(f"the service never followed the field: {f.dead()}")
                 t0 = t_follow + CPU_SETTLE_S
@@ -419,11 +420,6 @@ def _events(flights, kind: str) -> list[dict]:
 
     return [{"t": e.t, **e.fields} for path in sorted(flights.glob("*/events.jsonl"))
             for e in read_events(path) if e.kind == kind]
-
-
-def _follow_time(flights) -> float | None:
-    t = [e["t"] for e in _events(flights, "transition") if e.get("new") == "follow"]
-    return t[0] if t else None
 
 
 def _rss_mb(pid: int | str = "self") -> float:

@@ -27,6 +27,7 @@ import os
 import shutil
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,11 +38,11 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 
 from companion.config import config_from_dict, describe  # noqa: E402
-from companion.lab.demo import free_port  # noqa: E402
+from companion.lab.demo import SERVICE_GRACE, free_port  # noqa: E402
 from companion.lab.sitl_truth import (ARDUPILOT_QUANT, PX4_QUANT, Projection,  # noqa: E402
                                       Quantization, TruthFilter, dequantize, from_hil_state,
                                       from_sim_state, smooth)
-from companion.lab.windows import SETTLE_S, tracking_figures  # noqa: E402
+from companion.lab.windows import SETTLE_S, follow_time, tracking_figures  # noqa: E402
 from fields import paper  # noqa: E402
 
 __all__ = ["SitlOptions", "mocap_options", "SITLS", "fly", "sitl_binary", "take_realtime",
@@ -49,7 +50,6 @@ __all__ = ["SitlOptions", "mocap_options", "SITLS", "fly", "sitl_binary", "take_
 
 TRUTH_HZ = 100.0  # Hz: the truth reports asked for (both SITLs step at 250-400 Hz)
 FOLLOW_TIMEOUT = 150.0  # s: boot, ArduPilot's ~40 s of arming checks, take-off and entry
-LAND_TIMEOUT = 60.0  # s: SIGTERM to the service's exit (its own landing is <= 30 s)
 # Where a user's SITL binaries are found: these variables (the tests' `sitl` marker too).
 ENV_BINARY = {"px4": "FLATFIELD_PX4_SITL", "ardupilot": "FLATFIELD_ARDUPILOT_SITL"}
 
@@ -75,15 +75,17 @@ class Sitl:
     companion_url: str
     truth_url: str
     truth_message: str
+    truth_id: int  # its MAVLink message id
+    decode: Callable  # pymavlink message -> sitl_truth.Report
     quant: Quantization
     vision: dict
 
 
 SITLS = {
     "px4": Sitl("px4", "udpin:127.0.0.1:14540", "udpin:127.0.0.1:14550",
-                "HIL_STATE_QUATERNION", PX4_QUANT, PX4_VISION),
+                "HIL_STATE_QUATERNION", 115, from_hil_state, PX4_QUANT, PX4_VISION),
     "ardupilot": Sitl("ardupilot", "tcp:127.0.0.1:5760", "tcp:127.0.0.1:5762", "SIM_STATE",
-                      ARDUPILOT_QUANT, ARDUPILOT_VISION),
+                      108, from_sim_state, ARDUPILOT_QUANT, ARDUPILOT_VISION),
 }
 
 
@@ -179,7 +181,7 @@ class TruthLink:
         self.rate = 1.0
         self.projection: Projection | None = None
         self.filter: TruthFilter | None = None
-        self._last: tuple | None = None  # (arrival, q)
+        self._q: tuple | None = None  # the last report's attitude
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="truth", daemon=True)
@@ -204,10 +206,9 @@ class TruthLink:
             return False
 
     def _ask(self) -> None:
-        msg_id = {"HIL_STATE_QUATERNION": 115, "SIM_STATE": 108}[self.sitl.truth_message]
         # MAV_CMD_SET_MESSAGE_INTERVAL (511): the reports on this link, at TRUTH_HZ.
         self.conn.mav.command_long_send(self.conn.target_system or 1, self.conn.target_component or 1,
-                                        511, 0, msg_id, 1e6 / TRUTH_HZ, 0, 0, 0, 0, 0)
+                                        511, 0, self.sitl.truth_id, 1e6 / TRUTH_HZ, 0, 0, 0, 0, 0)
 
     def _run(self) -> None:
         want = self.sitl.truth_message
@@ -237,8 +238,7 @@ class TruthLink:
                     self.rate = clock_rate(recent)
                     next_fit = now + 1.0
             elif kind == want:
-                r = (from_hil_state if want == "HIL_STATE_QUATERNION" else from_sim_state)(m, now)
-                self._take(now, r)
+                self._take(now, self.sitl.decode(m))
 
     def _take(self, now: float, r) -> None:
         if r.lat_e7 == 0 and r.lon_e7 == 0:
@@ -250,17 +250,17 @@ class TruthLink:
                 self.projection = Projection(self.sitl.name, r.lat_e7, r.lon_e7, r.alt)
                 self.filter = TruthFilter(q.position_sigma(self.projection),
                                           q.velocity_sigma() * self.rate)
-            p, v = dequantize(r, self.projection, q)
+            p, v = dequantize(r.lat_e7, r.lon_e7, r.alt, r.v, self.projection, q)
             self.filter.update(now, p, v * self.rate)
-            self._last = (now, r.q)
+            self._q = r.q
 
     def state(self, now: float):
         """(position m NED, velocity m/s NED, q [w, x, y, z]) at monotonic now, or None."""
         with self._lock:
-            if self._last is None:
+            if self._q is None:
                 return None
             p, v = self.filter.predict_to(now)
-            return p, v, self._last[1]
+            return p, v, self._q
 
     def raw(self) -> dict:
         """Every report as received, as arrays: arrival (s monotonic), lat_e7, lon_e7,
@@ -282,17 +282,13 @@ def reconstruct(sitl: Sitl, raw: dict) -> dict:
     """The recorded truth from ``TruthLink.raw()``: t (s monotonic), position and velocity
     (m, m/s NED about the first report, smoothed), q, rates, and the simulator's clock
     rate against ours over the flight."""
-    from companion.lab.sitl_truth import Report
-
-    n = len(raw["arrival"])
-    if n < 2:
+    if len(raw["arrival"]) < 2:
         return {}
     proj = Projection(sitl.name, int(raw["lat_e7"][0]), int(raw["lon_e7"][0]), float(raw["alt"][0]))
     q = sitl.quant
     P, V = (np.array(a) for a in zip(*(
-        dequantize(Report(0.0, int(raw["lat_e7"][k]), int(raw["lon_e7"][k]), float(raw["alt"][k]),
-                          tuple(raw["v"][k]), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)), proj, q)
-        for k in range(n))))
+        dequantize(int(lat), int(lon), float(alt), v, proj, q)
+        for lat, lon, alt, v in zip(raw["lat_e7"], raw["lon_e7"], raw["alt"], raw["v"]))))
     rate = clock_rate(raw["clock"])
     t = raw["arrival"]
     ps, vs = smooth(t, P, V * rate, q.position_sigma(proj), q.velocity_sigma() * rate)
@@ -377,11 +373,6 @@ def _events(out: Path) -> list:
     return [e for path in sorted((out / "flights").glob("*/events.jsonl")) for e in read_events(path)]
 
 
-def _follow_time(out: Path) -> float | None:
-    t = [e.t for e in _events(out) if e.kind == "transition" and e.fields.get("new") == "follow"]
-    return t[0] if t else None
-
-
 def fly(opts: SitlOptions, children, log=print) -> dict:
     """One flight on the SITL of ``opts``; the processes go through ``children``
     (``companion.lab.processes.Children``). Returns the summary (also summary.json).
@@ -408,7 +399,7 @@ def fly(opts: SitlOptions, children, log=print) -> dict:
     (out / "companion.toml").write_text(describe(cfg))
     comp = children.spawn("companion", [os.sys.executable, "-m", "companion", "companion",
                                         "--config", str(out / "companion.toml")],
-                          out / "companion.log", grace=LAND_TIMEOUT)
+                          out / "companion.log", grace=SERVICE_GRACE)
     error = None
     t_follow = t_end = None
     rc = stopped = None
@@ -417,7 +408,7 @@ def fly(opts: SitlOptions, children, log=print) -> dict:
             for name, p in (("companion", comp), ("SITL", sitl_proc)):
                 if p is not None and p.poll() is not None:
                     raise RuntimeError(f"the {name} stopped (exit {p.returncode})")
-            t_follow = _follow_time(out)
+            t_follow = follow_time(out / "flights")
             if t_follow is not None:
                 break
             time.sleep(0.5)

@@ -48,11 +48,10 @@ JERK_PSD = 40.0
 
 @dataclass(frozen=True)
 class Report:
-    """One ground-truth report, decoded but not yet projected: t (s, the simulator's or
-    the arrival's clock), lat/lon (int 1e-7 deg), alt (m AMSL, as reported), v (m/s NED
-    as reported), q ([w, x, y, z] body-to-NED), rates (rad/s body FRD)."""
+    """One ground-truth report, decoded but not yet projected: lat/lon (int 1e-7 deg),
+    alt (m AMSL, as reported), v (m/s NED as reported), q ([w, x, y, z] body-to-NED),
+    rates (rad/s body FRD)."""
 
-    t: float
     lat_e7: int
     lon_e7: int
     alt: float
@@ -145,17 +144,18 @@ def _untruncate(v: float, step: float) -> float:
     return 0.0  # (-step, step): centred already
 
 
-def dequantize(r: Report, projection: Projection, quant: Quantization) -> tuple[np.ndarray, np.ndarray]:
-    """(position m NED, velocity m/s NED) of a report, the truncations' means put back."""
-    lat, lon = float(r.lat_e7), float(r.lon_e7)
+def dequantize(lat_e7: int, lon_e7: int, alt: float, v, projection: Projection,
+               quant: Quantization) -> tuple[np.ndarray, np.ndarray]:
+    """(position m NED, velocity m/s NED) of a report's fields (Report), the
+    truncations' means put back."""
+    lat, lon = float(lat_e7), float(lon_e7)
     if quant.latlon_truncated:
         lat, lon = _untruncate(lat, 1.0), _untruncate(lon, 1.0)
-    alt = r.alt
     if quant.alt_step:
         # PX4's mm and ArduPilot's cm of a positive altitude are both floors.
         alt = _untruncate(alt, quant.alt_step)
     p = np.array(projection.ned(lat, lon, alt))
-    v = np.array(r.v, dtype=float)
+    v = np.array(v, dtype=float)
     if quant.vel_step:
         v = np.array([_untruncate(x, quant.vel_step) for x in v])
     return p, v
@@ -235,14 +235,14 @@ def smooth(t: np.ndarray, p: np.ndarray, v: np.ndarray, sigma_p: np.ndarray,
     return xs[:, :, 0], xs[:, :, 1]
 
 
-def from_hil_state(m, t: float) -> Report:
+def from_hil_state(m) -> Report:
     """A Report from a pymavlink HIL_STATE_QUATERNION (PX4: velocities in cm/s, alt mm)."""
-    return Report(t, int(m.lat), int(m.lon), m.alt * 1e-3,
+    return Report(int(m.lat), int(m.lon), m.alt * 1e-3,
                   (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01), tuple(m.attitude_quaternion),
                   (m.rollspeed, m.pitchspeed, m.yawspeed))
 
 
-def from_sim_state(m, t: float) -> Report:
+def from_sim_state(m) -> Report:
     """A Report from a pymavlink SIM_STATE (ArduPilot: lat_int/lon_int, float velocities)."""
-    return Report(t, int(m.lat_int), int(m.lon_int), float(m.alt), (m.vn, m.ve, m.vd),
+    return Report(int(m.lat_int), int(m.lon_int), float(m.alt), (m.vn, m.ve, m.vd),
                   (m.q1, m.q2, m.q3, m.q4), (m.xgyro, m.ygyro, m.zgyro))

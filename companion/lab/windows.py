@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 __all__ = ["SETTLE_S", "ON_CYCLE_M", "MIN_SAMPLES", "tracking_figures", "figures_over",
-           "converged_after"]
+           "converged_after", "follow_time"]
 
 # s after FOLLOW starts: the entry's transient (the hand-over from the entry spline to
 # the field, and the feedback settling on it) is left out of the figures. Fixed before
@@ -75,3 +75,13 @@ def tracking_figures(t, radial, altitude, t_follow: float, t_end: float) -> dict
     out = figures_over(t, radial, altitude, t_follow + SETTLE_S, t_end)
     out["converged_s"] = converged_after(t, radial, altitude, t_follow, t_end)
     return out
+
+
+def follow_time(flights) -> float | None:
+    """When FOLLOW first began (s, the service's clock) in the flights logged under the
+    folder ``flights`` (companion.adapters.flightlog); None before it has."""
+    from companion.adapters.flightlog import read_events
+
+    t = [e.t for path in sorted(flights.glob("*/events.jsonl")) for e in read_events(path)
+         if e.kind == "transition" and e.fields.get("new") == "follow"]
+    return t[0] if t else None
